@@ -1,0 +1,1 @@
+"""Experiments, reports, figures and the ``trajmoe`` command line."""

@@ -1,0 +1,46 @@
+"""The ``trajmoe`` command line: a thin layer over importable functions.
+
+Each command module in ``eval`` exposes ``register(subparsers)``, which adds its subcommands and
+sets ``func`` (taking the parsed args, returning an exit code). User errors (TrajmoeError, and
+ValueError from input validation) print one line and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from optimal_control.errors import TrajmoeError
+
+COMMAND_MODULES = ("eval.cmd_systems",)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="trajmoe",
+        description="Learn discontinuous optimal trajectories with a mixture of experts and "
+        "validate them by tracking in MuJoCo.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except TrajmoeError as exc:
+        print(f"trajmoe {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"trajmoe {args.command}: interrupted; rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

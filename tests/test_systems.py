@@ -1,0 +1,256 @@
+"""The System spec, the registry and its plugin defects, physics validation, dm_control."""
+
+import json
+import textwrap
+
+import numpy as np
+import pytest
+
+from optimal_control import PluginError, Registry, SystemDefinitionError, SystemNotFound
+from optimal_control.registry import get_system
+from tracking.dmc import environment
+from tracking.physics_check import validate_system
+
+BUILTINS = ["pendulum", "vehicle"]
+
+
+def registered():
+    return [e.name for e in Registry().entries() if e.healthy]
+
+
+# -- conformance: the same checks over every registered system ------------------------------
+@pytest.mark.parametrize("name", registered())
+def test_every_registered_system_passes_physics_validation(name):
+    report = validate_system(get_system(name), n=1000, n_sequences=3)
+    assert report.passed, report.to_dict()
+    assert report.derivative_samples == 1000
+
+
+@pytest.mark.parametrize("name", registered())
+def test_trajectory_layout_round_trips(name):
+    s = get_system(name)
+    rng = np.random.default_rng(0)
+    Z = rng.normal(size=(3, s.trajectory_dim))
+    X, U, tf = s.unpack(Z)
+    assert X.shape == (3, s.n_knots, s.nx) and U.shape == (3, s.n_knots - 1, s.nu)
+    np.testing.assert_array_equal(s.pack(X, U, tf), Z)
+
+
+@pytest.mark.parametrize("name", registered())
+def test_dm_control_environment_matches_the_system(name):
+    s = get_system(name)
+    env = environment(s, random=3, control_timestep=0.02)
+    ts = env.reset()
+    x0 = ts.observation["state"]
+    assert x0.shape == (s.nx,)
+    assert np.all(x0 >= np.asarray(s.sampling.lower) - 1e-9)
+    assert np.all(x0 <= np.asarray(s.sampling.upper) + 1e-9)
+    spec = env.action_spec()
+    np.testing.assert_array_equal(spec.minimum, s.ocp.u_lower)
+    np.testing.assert_array_equal(spec.maximum, s.ocp.u_upper)
+    u = 0.5 * np.asarray(s.ocp.u_upper)
+    ts = env.step(u)
+    running = s.ocp.time_weight + np.sum(np.asarray(s.ocp.control_weights) * u**2)
+    assert ts.reward == pytest.approx(-running * 0.02)
+    # one control step of 20 ms against the planning model (RK4 at the same step)
+    x_ref = x0 + 0.02 * s.xdot(x0 + 0.01 * s.xdot(x0, u)[0], u)[0]
+    np.testing.assert_allclose(ts.observation["state"], x_ref, atol=2e-3)
+    # same seed, same episode
+    env2 = environment(s, random=3)
+    np.testing.assert_array_equal(env2.reset().observation["state"], x0)
+
+
+def test_builtin_sizes_and_paper_layouts():
+    p, v = get_system("pendulum"), get_system("vehicle")
+    assert p.trajectory_dim == 75 and v.trajectory_dim == 149
+    assert p.parameters("train").shape == (1281, 2)
+    assert p.parameters("validation").shape == (1000, 2)
+    assert v.sampling.train_n == 120_009 and v.sampling.validation_n == 10_000
+    assert len(p.ocp.starts) == 3 and len(v.ocp.starts) == 6
+
+
+def test_pendulum_validation_figures():
+    r = validate_system(get_system("pendulum"))
+    assert r.derivative_max_rel_error <= 1e-6
+    assert r.openloop_max_final_error <= 1e-6
+
+
+def test_vehicle_validation_figures():
+    r = validate_system(get_system("vehicle"))
+    assert r.derivative_max_rel_error <= 1e-2
+    assert r.openloop_max_final_error <= r.openloop_tol <= 0.1
+
+
+def test_variant_scales_masses_with_pymjcf():
+    p = get_system("pendulum")
+    heavy = p.variant(mass_scale=1.1)
+    assert heavy.name == "pendulum[mass_scale=1.1]"
+    assert heavy.model().body_mass[1] == pytest.approx(1.1 * p.model().body_mass[1])
+    fine = p.variant(timestep=0.001)
+    assert fine.model().opt.timestep == 0.001
+
+
+def test_expert_labels_recover_the_goal():
+    p = get_system("pendulum")
+    X = np.zeros((3, 25, 2))
+    X[:, -1, 0] = [-np.pi, np.pi, 3 * np.pi]
+    Z = p.pack(X, np.zeros((3, 24, 1)), np.ones(3))
+    np.testing.assert_array_equal(p.labels(Z), [0, 1, 2])
+
+
+def test_success_wraps_any_upright():
+    p = get_system("pendulum")
+    _, ok = p.succeeded(np.array([[np.pi, 0.0], [3 * np.pi, 0.0], [-np.pi + 0.05, 0.0],
+                                  [0.0, 0.0], [np.pi, 0.5]]))
+    assert ok.tolist() == [True, True, True, False, False]
+
+
+# -- plugin defects: each named with its reason, the others still load -----------------------
+DEFECTS = {
+    "import_error": "import no_such_module_xyz\n",
+    "factory_raises": "def make_system():\n    raise RuntimeError('boom in factory')\n",
+    "not_a_system": "def make_system():\n    return 42\n",
+    "missing_field": textwrap.dedent("""
+        from optimal_control.system import System
+        def make_system():
+            return System(name="nofield")
+    """),
+    "wrong_type": textwrap.dedent("""
+        import dataclasses
+        from optimal_control.systems.pendulum import make_system as _make
+        def make_system():
+            s = _make()
+            return dataclasses.replace(s, name="wrongtype", state_names="theta")
+    """),
+    "bad_mjcf": textwrap.dedent("""
+        import dataclasses
+        from optimal_control.systems.pendulum import make_system as _make
+        def make_system():
+            return dataclasses.replace(_make(), name="badmjcf", mjcf="<mujoco><worldbody><bodyy/></worldbody></mujoco>")
+    """),
+    "dim_mismatch": textwrap.dedent("""
+        import dataclasses
+        from optimal_control.systems.vehicle import make_system as _veh
+        from optimal_control.systems.pendulum import make_system as _make
+        def make_system():
+            return dataclasses.replace(_make(), name="dimmismatch", mjcf=_veh().mjcf)
+    """),
+}
+
+EXPECTED = {
+    "import_error": "ModuleNotFoundError",
+    "factory_raises": "boom in factory",
+    "not_a_system": "not a trajmoe System",
+    "missing_field": "missing",
+    "wrong_type": "state_names",
+    "bad_mjcf": "does not compile",
+    "dim_mismatch": "dimensions disagree",
+}
+
+
+@pytest.fixture
+def defect_files(tmp_path):
+    files = {}
+    for key, body in DEFECTS.items():
+        f = tmp_path / f"{key}.py"
+        f.write_text(body)
+        files[key] = f
+    return files
+
+
+@pytest.mark.parametrize("defect", sorted(DEFECTS))
+def test_each_plugin_defect_is_reported_and_others_load(defect, defect_files):
+    registry = Registry()
+    entry = registry.load_file(str(defect_files[defect]))
+    assert not entry.healthy
+    assert EXPECTED[defect] in entry.error
+    assert {"pendulum", "vehicle"} <= {e.name for e in registry.entries() if e.healthy}
+    with pytest.raises(PluginError, match=EXPECTED[defect]):
+        get_system(str(defect_files[defect]))
+
+
+@pytest.mark.parametrize("defect", ["import_error", "bad_mjcf", "dim_mismatch", "missing_field"])
+def test_cli_defect_is_one_line_exit_2(defect, defect_files, cli):
+    res = cli("validate-system", defect_files[defect])
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and EXPECTED[defect] in lines[0] and "Traceback" not in res.stderr
+    listing = cli("systems", "--system", defect_files[defect])
+    assert listing.returncode == 0
+    assert "BROKEN" in listing.stdout and "pendulum" in listing.stdout and "vehicle" in listing.stdout
+
+
+def test_broken_entry_point_plugin_does_not_stop_the_listing(tmp_path, cli):
+    """A real distribution on sys.path whose entry points are broken in two ways."""
+    dist = tmp_path / "brokenplugin-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: brokenplugin\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text(
+        "[trajmoe.systems]\nghost = brokenplugin_mod:make_system\n"
+    )
+    (tmp_path / "brokenplugin_mod.py").write_text(
+        "import no_such_dependency_abc\n"
+    )
+    env = {"PYTHONPATH": str(tmp_path)}
+    res = cli("systems", "--json", env=env)
+    assert res.returncode == 0, res.stderr
+    rows = {r["name"]: r for r in json.loads(res.stdout)}
+    assert rows["pendulum"]["healthy"] and rows["vehicle"]["healthy"]
+    assert not rows["ghost"]["healthy"] and "no_such_dependency_abc" in rows["ghost"]["error"]
+    assert "brokenplugin 0.1" in rows["ghost"]["source"]
+    res = cli("validate-system", "ghost", env=env)
+    assert res.returncode == 2 and "ghost" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_misnamed_entry_point_is_a_defect():
+    registry = Registry(discover=False)
+    from optimal_control.systems.pendulum import make_system
+
+    entry = registry.add_factory("notpendulum", make_system)
+    assert not entry.healthy and "returned a system named 'pendulum'" in entry.error
+
+
+def test_unknown_system_suggests_the_nearest(cli):
+    with pytest.raises(SystemNotFound, match="did you mean 'pendulum'"):
+        get_system("pendulm")
+    res = cli("validate-system", "no-such-system")
+    assert res.returncode == 2
+    assert res.stderr.strip().startswith("trajmoe validate-system: error: unknown system")
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_system_checks_its_fields():
+    from optimal_control.systems.pendulum import make_system
+    import dataclasses
+
+    s = make_system()
+    with pytest.raises(SystemDefinitionError, match="ocp.u_lower.*1 entries"):
+        dataclasses.replace(s, ocp=dataclasses.replace(s.ocp, u_lower=(-1.0, -1.0)))
+    with pytest.raises(SystemDefinitionError, match="'dynamics' must be callable"):
+        dataclasses.replace(s, dynamics=3)
+
+
+def test_cli_systems_and_validate_print_figures(cli):
+    res = cli("systems")
+    assert res.returncode == 0
+    for name in BUILTINS:
+        assert name in res.stdout
+    res = cli("validate-system", "pendulum", "--json")
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout)
+    assert report["passed"] and report["derivative_max_rel_error"] <= 1e-6
+
+
+def test_validate_exits_1_outside_tolerance(tmp_path, cli):
+    """A pendulum whose MJCF is heavier than its planning model fails check (b) with exit 1."""
+    f = tmp_path / "heavy.py"
+    f.write_text(textwrap.dedent("""
+        import dataclasses
+        from optimal_control.systems.pendulum import make_system as _make
+        def make_system():
+            s = _make()
+            return dataclasses.replace(s.variant(mass_scale=1.2), name="heavy")
+    """))
+    res = cli("validate-system", f"{f}:make_system")
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "FAIL" in res.stdout and "max relative error" in res.stdout
