@@ -1,0 +1,180 @@
+"""Cart-pole swing-up: the example trajmoe plugin, and the template for a new MJCF system.
+
+State (x, theta, xdot, thetadot), control the horizontal force F on the cart. theta = 0 hangs
+straight down, positive theta swings the pole toward +x, upright is theta = +-pi.
+
+Planning model: the exact rigid-body dynamics of ``cartpole.xml`` (a cart of mass M on a
+frictionless slide, a uniform rod of mass m, centre of mass at l below the hinge, inertia I about
+its centre; no damping, no friction, no contacts, armature 0). With s = sin(theta),
+c = cos(theta) the Lagrangian gives
+
+    [M + m      m l c    ] [xddot    ]   [F + m l s thetadot^2]
+    [m l c      m l^2 + I] [thetaddot] = [-m g l s            ]
+
+solved here in closed form (the determinant is >= (M + m) I + M m l^2 > 0 everywhere). MuJoCo
+computes the same equations, so ``qacc`` agrees to round-off (~1e-14 relative).
+
+OCP: min tf + R int F^2 dt, |F| <= 20 N, |x| <= 2 m (the track), tf in [0.5, 10] s, terminal
+state x = xdot = thetadot = 0 and theta = -pi or +pi: two homotopy classes, swinging up through
+negative or positive angles (two experts; by the symmetry (x, theta, F) -> (-x, -theta, -F) of the
+symmetric sampling box each class holds about half the samples). Initial states are sampled
+around the hanging position; from there an upright at +-3pi needs a full extra revolution and
+was never cheaper in the prototype (60 samples, half of them at the box corners leaning and
+turning toward one side: always >= 0.3 costlier), so the two goals cover the optima.
+
+Two cold-start guesses per goal ("direct": a smooth swing straight to the goal, tf = 2 s;
+"pump": the same with a 1 rad counter-swing first, tf = 3 s). A prototype (CasADi multiple
+shooting with these settings, IPOPT defaults) on 200 validation samples: "direct" converged in
+79% of solves, "pump" in 95%, every sample had a converged start; the best solutions had
+tf = 1.6 +- 0.2 s (1.3 to 2.1), |x| <= 1.2 m, |F| <= 19 N, class shares 0.55 / 0.45, and
+replaying their controls through the exact ODE ends within 2.3e-3 of the goal. ``trajmoe
+generate cartpole --split validation --n 200`` agrees (200/200 converged, tf 1.58 +- 0.23 s), and
+TVLQR tracking of those solutions in MuJoCo (``tracking.rollout.Tracker``) succeeds 200/200 with
+final error <= 2.6e-3 at tf (<= 3.9e-4 after the 2 s settle).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from optimal_control.system import (
+    OCP,
+    Goal,
+    Sampling,
+    System,
+    Validation,
+    joint_state_map,
+    wrap_angle,
+)
+
+# Physical parameters. They must equal cartpole.xml (tests/test_example_plugin.py checks it).
+CART_MASS = 1.0  # M, kg
+POLE_MASS = 0.3  # m, kg (uniform rod, length 1 m)
+POLE_COM = 0.5  # l, m: hinge to the rod's centre of mass
+POLE_INERTIA = POLE_MASS * 1.0**2 / 12.0  # I, kg m^2: about the centre of mass, m L^2 / 12
+GRAVITY = 9.81  # g, m/s^2
+
+FORCE_MAX = 20.0  # N; = the actuator's ctrlrange
+TRACK = 2.0  # m; |x| <= TRACK in the OCP (the MuJoCo slide is unlimited, see cartpole.xml)
+EFFORT_WEIGHT = 0.01  # R in J = tf + R int F^2 dt (1 s of time ~ 10 N held for 1 s)
+
+GOAL_ANGLES = (-np.pi, np.pi)
+# ||(x, wrap(theta - pi), xdot, thetadot)_f||_2 in m, rad, m/s, rad/s: within 0.1 rad (6 deg)
+# of upright, 10 cm of the centre, nearly at rest, a state any balancing controller catches.
+# The OCP's own discretisation (RK4, 2 substeps) leaves <= 2.3e-3 against the exact ODE and
+# oracle TVLQR tracking in MuJoCo ends <= 2.6e-3 from the goal: a 40x margin, while a pole
+# that is still swinging or falling is rejected.
+SUCCESS_TOLERANCE = 0.1
+
+
+def mjcf_path() -> str:
+    """Filesystem path of ``cartpole.xml``, beside this module (installed as package data).
+
+    Relative to ``__file__`` so that the module also works loaded as a single file
+    (``trajmoe validate-system path/to/cartpole.py:make_system``).
+    """
+    return str(Path(__file__).with_name("cartpole.xml"))
+
+
+def dynamics(x, u):
+    """xdot = f(x, u) on CasADi symbols: x = (x, theta, xdot, thetadot), u = (F,)."""
+    import casadi as ca
+
+    M, m, lc, Ic, g = CART_MASS, POLE_MASS, POLE_COM, POLE_INERTIA, GRAVITY
+    s, c = ca.sin(x[1]), ca.cos(x[1])
+    thetadot, force = x[3], u[0]
+    a = force + m * lc * s * thetadot**2  # generalised force on x, with the centrifugal term
+    b = -m * g * lc * s  # generalised force on theta (gravity)
+    det = (M + m) * (m * lc**2 + Ic) - (m * lc * c) ** 2
+    xddot = ((m * lc**2 + Ic) * a - m * lc * c * b) / det
+    thetaddot = ((M + m) * b - m * lc * c * a) / det
+    return ca.vertcat(x[2], thetadot, xddot, thetaddot)
+
+
+def initial_guess(x0, goal: Goal, guess: str, n_knots: int):
+    """A smooth (cosine-eased) path from x0 to the goal with consistent velocities, zero force.
+
+    ``direct`` swings straight to the goal angle in 2 s; ``pump`` first swings 1 rad the other
+    way (the energy-pumping shape) and takes 3 s.
+    """
+    if guess not in ("direct", "pump"):
+        raise ValueError(f"cartpole guesses are 'direct' and 'pump', got {guess!r}")
+    x0 = np.asarray(x0, dtype=float)
+    tf, pump = (3.0, 1.0) if guess == "pump" else (2.0, 0.0)
+    theta_f = float(goal.target[1])
+    s = np.linspace(0.0, 1.0, n_knots)
+    ease = (1.0 - np.cos(np.pi * s)) / 2.0  # 0 -> 1 with zero slope at both ends
+    dease = np.pi / 2.0 * np.sin(np.pi * s) / tf  # d(ease)/dt
+    away = -np.sign(theta_f) * pump  # the counter-swing goes against the goal's direction
+    X = np.empty((n_knots, 4))
+    X[:, 0] = x0[0] * (1.0 - ease)
+    X[:, 1] = x0[1] + (theta_f - x0[1]) * ease + away * np.sin(np.pi * s)
+    X[:, 2] = -x0[0] * dease
+    X[:, 3] = (theta_f - x0[1]) * dease + away * np.pi / tf * np.cos(np.pi * s)
+    X[0] = x0
+    X[-1] = [0.0, theta_f, 0.0, 0.0]
+    return X, np.zeros((n_knots - 1, 1)), tf
+
+
+def success_error(final_states):
+    """Distance of final states (n, 4) to the upright at rest at x = 0 (either upright)."""
+    x = np.atleast_2d(final_states)
+    return np.sqrt(x[:, 0] ** 2 + wrap_angle(x[:, 1] - np.pi) ** 2 + x[:, 2] ** 2 + x[:, 3] ** 2)
+
+
+def expert_labels(system: System, Z):
+    """Which upright each trajectory reaches: 0 for theta_f = -pi, 1 for +pi."""
+    X, _, _ = system.unpack(Z)
+    theta_f = X[:, -1, 1]
+    return np.argmin(np.abs(theta_f[:, None] - np.asarray(GOAL_ANGLES)[None, :]), axis=1)
+
+
+def make_system() -> System:
+    """The entry point (``trajmoe.systems``: ``cartpole = "trajmoe_cartpole:make_system"``)."""
+    return System(
+        name="cartpole",
+        mjcf=mjcf_path(),
+        state_names=("x", "theta", "xdot", "thetadot"),
+        control_names=("force",),
+        angle_states=(1,),
+        dynamics=dynamics,
+        ocp=OCP(
+            n_knots=25,
+            substeps=2,
+            tf_bounds=(0.5, 10.0),
+            u_lower=(-FORCE_MAX,),
+            u_upper=(FORCE_MAX,),
+            x_lower=(-TRACK, -np.inf, -np.inf, -np.inf),
+            x_upper=(TRACK, np.inf, np.inf, np.inf),
+            control_weights=(EFFORT_WEIGHT,),
+            time_weight=1.0,
+            goals=tuple(
+                Goal(f"theta_f={a / np.pi:+.0f}pi", (0.0, float(a), 0.0, 0.0)) for a in GOAL_ANGLES
+            ),
+            guesses=("direct", "pump"),
+            initial_guess=initial_guess,
+        ),
+        sampling=Sampling(
+            lower=(-1.0, -np.pi / 2, -0.5, -1.0),
+            upper=(1.0, np.pi / 2, 0.5, 1.0),
+            # `trajmoe generate` solved 200 samples in 34 s on 2 workers
+            train_n=10_000,
+            validation_n=1_000,
+        ),
+        # the OCP state is (qpos, qvel) = (x, theta, xdot, thetadot) and ctrl is the force
+        mujoco=joint_state_map(nq=2),
+        # Measured (check_physics.py, trajmoe validate-system): xdot agrees to 2e-15 relative
+        # (1.9e-15 at 2000 samples in the box; 2.4e-15 at 20000 in |x| <= 2, any theta,
+        # |xdot| <= 5, |thetadot| <= 15); the 3 s open loop (CasADi RK4 at 2 ms vs mj_step, RK4
+        # at 2 ms) to 2e-14 (1.3e-9 after 10 s of near-bang-bang full force from the wide box).
+        # 1e-6 keeps 8 orders of margin, yet a pole mass off by 1e-6 relative moves the 3 s open
+        # loop by 6e-5 (off by 1e-8: 6e-7).
+        validation=Validation(derivative_rtol=1e-6, openloop_horizon=3.0, openloop_tol=1e-6),
+        success_error=success_error,
+        success_tolerance=SUCCESS_TOLERANCE,
+        expert_labels=expert_labels,
+        n_experts=2,
+        description="cart-pole swing-up to either upright (example plugin); 2 homotopy classes",
+    )
