@@ -1,0 +1,431 @@
+"""TVLQR tracking of trajectory vectors inside MuJoCo, batched over many rollouts.
+
+One rollout: the System's MJCF, started at x0; every control period (default 50 Hz, a whole
+number of physics steps) the controller reads the MuJoCo state, maps it to the OCP state and
+applies
+
+    u_j = clip(u_ref_j - K_j (x_j - x_ref_j), u_lower, u_upper)
+
+held for the period (zero-order hold of MuJoCo's ``ctrl = system.mujoco.ctrl(x_j, u_j)``; for the
+vehicle the steering command u_theta * v is thus held at the control rate). K comes from a
+finite-horizon discrete Riccati pass along the reference linearised with the planning model
+(``tracking.lqr``); the horizon is tf plus ``settle_time``, during which the reference is the
+equilibrium nearest to the final knot. Success is ``system.succeeded`` at the end (angles
+wrapped there; the feedback error itself uses raw angles, consistent with the continuous
+reference).
+
+Rollouts run in a ``mujoco.batch.Batch`` (a thread pool stepping every live simulation one
+control period per call), in chunks to bound memory. Results depend only on (x0, Z) and the
+Tracker's settings: not on the chunking, the thread count or the other rollouts of the batch.
+
+Reasons: ``ok`` (success), ``missed`` (finished, final state outside the tolerance),
+``diverged`` (a MuJoCo warning, or the tracking error beyond ``divergence_limit``), ``nan``
+(non-finite state), ``invalid-reference`` (NaN/inf, tf <= 0 or absurd entries in Z: not run),
+``invalid-initial-state`` (non-finite x0, or entries beyond 1e6: not run).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from optimal_control.system import System
+from tracking.lqr import PlanningModel, riccati
+from tracking.reference import (
+    ABSURD,
+    align_angles,
+    check_references,
+    nearest_equilibrium,
+    sample_reference,
+)
+
+REASONS = ("ok", "missed", "diverged", "nan", "invalid-reference", "invalid-initial-state")
+
+
+def default_weights(system: System):
+    """Per-control-period LQR weights (Q, R, Qf) from the system's spec.
+
+    Q = diag(10 for angle states, 1 for the others); R = 0.1 diag(control_weights / u_max^2),
+    each control normalised by its bound; Qf = 10 Q.
+    """
+    q = np.ones(system.nx)
+    q[list(system.angle_states)] = 10.0
+    umax = np.maximum(np.abs(system.ocp.u_lower), np.abs(system.ocp.u_upper))
+    r = 0.1 * np.asarray(system.ocp.control_weights, dtype=float) / umax**2
+    Q = np.diag(q)
+    return Q, np.diag(r), 10.0 * Q
+
+
+@dataclass
+class RolloutResults:
+    """Outcome of n rollouts. Arrays are indexed by rollout.
+
+    final_state (n, nx), error (n,) = the system's success error of the final state (inf when
+    not run or diverged), success (n,) bool, reason (n,) str, steps (n,) control periods
+    executed, horizon (n,) control periods planned (tf + settle), x0 (n, nx) and Z (n, m) the
+    inputs. With ``record``: ``time`` (J+1,) at the control rate and per rollout ``states``
+    (n, J+1, nx), ``controls`` (n, J, nu) (the OCP controls applied), ``ref_states``,
+    ``ref_controls``, ``tracking_error`` (n, J+1) = ||x - x_ref||_2 (raw angles); NaN past a
+    rollout's end.
+    """
+
+    system_name: str
+    final_state: np.ndarray
+    error: np.ndarray
+    success: np.ndarray
+    reason: np.ndarray
+    steps: np.ndarray
+    horizon: np.ndarray
+    x0: np.ndarray
+    Z: np.ndarray
+    control_period: float
+    tf: np.ndarray
+    time: np.ndarray | None = None
+    states: np.ndarray | None = None
+    controls: np.ndarray | None = None
+    ref_states: np.ndarray | None = None
+    ref_controls: np.ndarray | None = None
+    tracking_error: np.ndarray | None = None
+    settings: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.success)
+
+    @property
+    def n_success(self) -> int:
+        return int(self.success.sum())
+
+    @property
+    def recorded(self) -> bool:
+        return self.states is not None
+
+    def counts(self) -> dict[str, int]:
+        """How many rollouts ended for each reason (reasons that occurred)."""
+        keys, cnt = np.unique(self.reason, return_counts=True)
+        return {str(k): int(c) for k, c in zip(keys, cnt, strict=True)}
+
+    def select(self, idx) -> RolloutResults:
+        """The rollouts ``idx`` (indices or a boolean mask) as their own results."""
+        idx = np.arange(len(self))[np.asarray(idx)] if np.asarray(idx).dtype == bool \
+            else np.asarray(idx, dtype=np.int64)
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("system_name", "control_period", "time", "settings") or v is None:
+                out[f.name] = v
+            else:
+                out[f.name] = v[idx]
+        return RolloutResults(**out)
+
+    @staticmethod
+    def concatenate(parts: list[RolloutResults]) -> RolloutResults:
+        first = parts[0]
+        out = {}
+        J = max((len(p.time) for p in parts if p.time is not None), default=0)
+        for f in dataclasses.fields(first):
+            v = getattr(first, f.name)
+            if f.name in ("system_name", "control_period", "settings"):
+                out[f.name] = v
+            elif f.name == "time":
+                out[f.name] = None if v is None else np.arange(J) * first.control_period
+            elif v is None:
+                out[f.name] = None
+            elif f.name in ("states", "controls", "ref_states", "ref_controls",
+                            "tracking_error"):
+                length = J if f.name in ("states", "ref_states", "tracking_error") else J - 1
+                out[f.name] = np.concatenate(
+                    [_pad(getattr(p, f.name), length) for p in parts], axis=0)
+            else:
+                out[f.name] = np.concatenate([getattr(p, f.name) for p in parts], axis=0)
+        return RolloutResults(**out)
+
+    def summary(self) -> str:
+        c = ", ".join(f"{k} {v}" for k, v in sorted(self.counts().items()))
+        return f"{self.system_name}: {self.n_success}/{len(self)} succeeded ({c})"
+
+
+def _pad(a: np.ndarray, length: int) -> np.ndarray:
+    if a.shape[1] >= length:
+        return a[:, :length]
+    pad = np.full((a.shape[0], length - a.shape[1]) + a.shape[2:], np.nan)
+    return np.concatenate([a, pad], axis=1)
+
+
+class Tracker:
+    """TVLQR tracking of a System's trajectory vectors in MuJoCo.
+
+    Args:
+        system: the System (its MJCF is the simulator, its CasADi dynamics the planning model).
+        control_rate: controller frequency in Hz; the period is rounded to a whole number of
+            physics steps (the model's timestep).
+        settle_time: seconds after tf during which the controller stabilises the equilibrium
+            nearest to the reference's final state; success is judged at tf + settle_time.
+        Q, R, Qf: per-control-period LQR weights (default ``default_weights(system)``).
+        interpolation: ``"hermite"`` (cubic, knot slopes from the planning model) or
+            ``"linear"`` states between knots.
+        substeps: RK4 steps per control period in the discretised planning model.
+        divergence_limit: a tracking error (inf-norm, raw units) beyond this is ``diverged``.
+        max_tf: longest tf accepted (default 2 x the OCP's upper tf bound); longer references
+            are ``invalid-reference``.
+        model: an MjModel to simulate instead of the system's own (e.g. a perturbed variant);
+            the controller still plans with the nominal CasADi model. The Tracker simulates a
+            copy (with collision detection off when no geom pair can collide).
+    """
+
+    def __init__(self, system: System, control_rate: float = 50.0, settle_time: float = 2.0,
+                 Q=None, R=None, Qf=None, interpolation: str = "hermite", substeps: int = 2,
+                 divergence_limit: float = 1e3, max_tf: float | None = None, model=None):
+        if not control_rate > 0:
+            raise ValueError(f"control_rate must be positive, got {control_rate!r}")
+        if not settle_time >= 0:
+            raise ValueError(f"settle_time must be >= 0, got {settle_time!r}")
+        if interpolation not in ("hermite", "linear"):
+            raise ValueError(f"interpolation must be 'hermite' or 'linear', got {interpolation!r}")
+        self.system = system
+        self.model = _fast_model(system.model() if model is None else copy.copy(model))
+        self.timestep = float(self.model.opt.timestep)
+        self.physics_per_control = max(1, int(round(1.0 / (control_rate * self.timestep))))
+        self.control_period = self.physics_per_control * self.timestep
+        self.settle_time = float(settle_time)
+        dQ, dR, dQf = default_weights(system)
+        self.Q = dQ if Q is None else _matrix(Q, system.nx, "Q")
+        self.R = dR if R is None else _matrix(R, system.nu, "R")
+        self.Qf = dQf if Qf is None else _matrix(Qf, system.nx, "Qf")
+        self.interpolation = interpolation
+        self.substeps = int(substeps)
+        self.divergence_limit = float(divergence_limit)
+        self.max_tf = 2.0 * system.ocp.tf_bounds[1] if max_tf is None else float(max_tf)
+        self.u_lower = np.asarray(system.ocp.u_lower, dtype=float)
+        self.u_upper = np.asarray(system.ocp.u_upper, dtype=float)
+        self._planning: dict[int, PlanningModel] = {}
+
+    def settings(self) -> dict:
+        return {
+            "control_period": self.control_period, "physics_timestep": self.timestep,
+            "settle_time": self.settle_time, "interpolation": self.interpolation,
+            "substeps": self.substeps, "divergence_limit": self.divergence_limit,
+            "max_tf": self.max_tf, "Q": self.Q.tolist(), "R": self.R.tolist(),
+            "Qf": self.Qf.tolist(),
+        }
+
+    def planning_model(self, threads: int = 1) -> PlanningModel:
+        if threads not in self._planning:
+            self._planning[threads] = PlanningModel(
+                self.system, self.control_period, self.substeps, threads)
+        return self._planning[threads]
+
+    # ------------------------------------------------------------------------------------------
+    def rollout(self, x0, Z, record: bool = True) -> RolloutResults:
+        """One rollout from x0 (nx,) tracking Z (m,): results of length 1."""
+        return self.rollout_batch(np.atleast_2d(x0), np.atleast_2d(Z), workers=1, record=record)
+
+    def rollout_batch(self, X0, Z, workers: int = 2, record: bool = False,
+                      chunk_size: int = 512, progress=None) -> RolloutResults:
+        """Rollouts from X0 (n, nx) tracking Z (n, m) (or one Z (m,) for all).
+
+        ``workers`` threads step the simulations; ``record`` keeps the time series (memory:
+        ~ n x (tf + settle) x rate x (2 nx + 2 nu + 1) x 8 bytes). ``progress(k)`` is called after
+        every chunk with k = the number of rollouts finished so far (cumulative, up to n).
+        """
+        s = self.system
+        X0 = np.atleast_2d(np.asarray(X0, dtype=float))
+        Z = np.asarray(Z, dtype=float)
+        if Z.ndim == 1:
+            Z = np.broadcast_to(Z, (X0.shape[0], Z.shape[0]))
+        if X0.shape[1] != s.nx:
+            raise ValueError(f"initial states of {s.name} have {s.nx} entries, got {X0.shape[1]}")
+        if Z.shape[1] != s.trajectory_dim:
+            raise ValueError(f"trajectory vectors of {s.name} have {s.trajectory_dim} entries, "
+                             f"got {Z.shape[1]}")
+        if Z.shape[0] != X0.shape[0]:
+            raise ValueError(f"{X0.shape[0]} initial states but {Z.shape[0]} trajectory vectors")
+        n = X0.shape[0]
+        workers = max(1, int(workers))
+        if n == 0:
+            return self._run_chunk(X0, Z, workers, record)
+        # chunks of similar length (sorted by tf): less padding, bounded memory; the results
+        # do not depend on the chunking
+        with np.errstate(invalid="ignore"):
+            tf = np.where(np.isfinite(Z[:, -1]) & (Z[:, -1] > 0), Z[:, -1], 0.0)
+            tf = np.minimum(tf, self.max_tf)
+        order = np.argsort(tf, kind="stable")
+        steps = np.ceil((tf + self.settle_time) / self.control_period) + 1
+        parts, start = [], 0
+        while start < n:
+            stop = start + 1
+            while (stop < n and stop - start < chunk_size
+                   and (stop + 1 - start) * steps[order[stop]] <= self.MAX_CHUNK_STEPS):
+                stop += 1
+            idx = order[start:stop]
+            parts.append(self._run_chunk(X0[idx], Z[idx], workers, record))
+            if progress is not None:
+                progress(stop)
+            start = stop
+        res = parts[0] if len(parts) == 1 else RolloutResults.concatenate(parts)
+        return res.select(np.argsort(order, kind="stable"))
+
+    # rollouts x control periods per chunk (~300 bytes each for a 4-state system)
+    MAX_CHUNK_STEPS = 400_000
+
+    # ------------------------------------------------------------------------------------------
+    def _run_chunk(self, X0, Z, workers, record) -> RolloutResults:
+        import mujoco
+        import mujoco.batch
+
+        s, mp = self.system, self.system.mujoco
+        n, nx, nu = X0.shape[0], s.nx, s.nu
+        dt = self.control_period
+        reason = np.full(n, "", dtype=object)
+        valid_ref = check_references(s, Z, self.max_tf) if n else np.zeros(0, bool)
+        with np.errstate(invalid="ignore"):
+            valid_x0 = np.isfinite(X0).all(axis=1) & (np.abs(X0) < ABSURD).all(axis=1)
+        reason[~valid_ref] = "invalid-reference"
+        reason[valid_ref & ~valid_x0] = "invalid-initial-state"
+        live = valid_ref & valid_x0
+        Zs = np.where(live[:, None], Z, 0.0)
+        Zs[~live, -1] = 1.0                       # a harmless placeholder for skipped rollouts
+        _, U, tf = s.unpack(Zs)
+        n_steps = np.where(live, np.ceil((tf + self.settle_time) / dt - 1e-9).astype(np.int64), 0)
+        J = int(n_steps.max()) if n else 0
+
+        plan = self.planning_model(workers)
+        Xk, _, _ = s.unpack(Zs)
+        xe, ue = nearest_equilibrium(plan, Xk[:, -1], U[:, -1], self.u_lower, self.u_upper)
+        xe = np.where(np.isfinite(xe), xe, Xk[:, -1])
+        ue = np.where(np.isfinite(ue), ue, U[:, -1])
+        xr, ur = sample_reference(s, plan, Zs, dt, np.maximum(n_steps, 1), xe, ue,
+                                  self.interpolation)
+        Jr = ur.shape[1]
+        # linearise along the reference; in the settle phase (the period starts after tf)
+        # every point of a rollout is its equilibrium: one evaluation each
+        moving = (np.arange(Jr)[None, :] * dt) <= tf[:, None] + 1e-12
+        A = np.empty((n, Jr, nx, nx))
+        B = np.empty((n, Jr, nx, nu))
+        _, A[moving], B[moving] = plan.discrete(xr[:, :Jr][moving], ur[moving])
+        _, Ae, Be = plan.discrete(xe, ue)
+        rows_s, cols_s = np.nonzero(~moving)
+        A[rows_s, cols_s] = Ae[rows_s]
+        B[rows_s, cols_s] = Be[rows_s]
+        K = riccati(A, B, self.Q, self.R, self.Qf, n_steps)
+        del A, B
+
+        x0 = align_angles(s, np.where(live[:, None], X0, 0.0), xr[:, 0])
+        final = np.full((n, nx), np.nan)
+        last = np.full((n, nx), np.nan)
+        steps = np.zeros(n, dtype=np.int64)
+        if record:
+            states = np.full((n, J + 1, nx), np.nan)
+            controls = np.full((n, J, nu), np.nan)
+            terr = np.full((n, J + 1), np.nan)
+
+        ids_all = np.flatnonzero(live)
+        if len(ids_all):
+            batch = mujoco.batch.Batch(self.model, len(ids_all), nthread=workers)
+            qpos_b, qvel_b, ctrl_b = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
+            qp0, qv0 = mp.to_mujoco(x0[ids_all], ur[ids_all, 0])
+            qpos_b[:] = qp0
+            qvel_b[:] = qv0
+            ctrl_b[:] = 0.0
+            running = np.ones(len(ids_all), dtype=bool)     # per batch row
+            warn0 = batch.warning[:, :, 1].sum(axis=1).copy()
+            with np.errstate(invalid="ignore", over="ignore"):
+                for j in range(J + 1):
+                    rows = np.flatnonzero(running)
+                    if len(rows) == 0:
+                        break
+                    ids = ids_all[rows]
+                    x = np.asarray(mp.from_mujoco(qpos_b[rows], qvel_b[rows]), dtype=float)
+                    e = x - xr[ids, j]
+                    bad_warn = batch.warning[rows, :, 1].sum(axis=1) > warn0[rows]
+                    bad_nan = ~np.isfinite(x).all(axis=1)
+                    bad_div = ~bad_nan & (np.abs(e).max(axis=1) > self.divergence_limit)
+                    if record:
+                        states[ids, j] = x
+                        terr[ids, j] = np.linalg.norm(e, axis=1)
+                    fail = bad_warn | bad_nan | bad_div
+                    if fail.any():
+                        reason[ids[fail & bad_nan & ~bad_warn]] = "nan"
+                        reason[ids[fail & ~(bad_nan & ~bad_warn)]] = "diverged"
+                        # after a warning MuJoCo has reset the state: report the last one read
+                        final[ids[fail]] = np.where(bad_warn[fail, None], last[ids[fail]],
+                                                    x[fail])
+                        steps[ids[fail]] = j
+                        running[rows[fail]] = False
+                    done = ~fail & (j >= n_steps[ids])
+                    if done.any():
+                        final[ids[done]] = x[done]
+                        steps[ids[done]] = j
+                        running[rows[done]] = False
+                    go = ~fail & ~done
+                    if not go.any():
+                        break
+                    rows, ids, x, e = rows[go], ids[go], x[go], e[go]
+                    last[ids] = x
+                    u = ur[ids, j] - np.einsum("nij,nj->ni", K[ids, j], e)
+                    u = np.clip(u, self.u_lower, self.u_upper)
+                    if record:
+                        controls[ids, j] = u
+                    ctrl_b[rows] = mp.ctrl(x, u)
+                    try:
+                        batch.step(rows, nstep=self.physics_per_control)
+                    except mujoco.batch.SimulationError as exc:  # an engine error: those fail
+                        bad = np.isin(rows, exc.ids)
+                        reason[ids[bad]] = "diverged"
+                        steps[ids[bad]] = j
+                        running[rows[bad]] = False
+
+        err, ok = s.succeeded(np.where(np.isfinite(final), final, 0.0)) if n else (
+            np.zeros(0), np.zeros(0, bool))
+        err = np.where(np.isfinite(final).all(axis=1), err, np.inf)
+        ok = ok & np.isfinite(final).all(axis=1) & (reason == "")
+        reason[(reason == "") & ok] = "ok"
+        reason[reason == ""] = "missed"
+        err = np.where(np.isin(reason, ("ok", "missed")), err, np.inf)
+        res = RolloutResults(
+            system_name=s.name, final_state=final, error=err, success=ok,
+            reason=reason.astype(str), steps=steps, horizon=n_steps, x0=np.array(X0),
+            Z=np.array(Z), control_period=dt, tf=np.where(live, tf, np.nan),
+            settings=self.settings(),
+        )
+        if record:
+            res.time = np.arange(J + 1) * dt
+            res.states = states
+            res.controls = controls
+            past = np.arange(J + 1)[None, :] > n_steps[:, None]
+            rs = np.where(past[..., None] | ~live[:, None, None], np.nan, xr[:, :J + 1])
+            rc = np.where(past[:, 1:, None] | ~live[:, None, None], np.nan, ur[:, :J])
+            res.ref_states, res.ref_controls, res.tracking_error = rs, rc, terr
+        return res
+
+
+def _fast_model(model):
+    """Skip collision detection when no geom pair can ever collide (no contype/conaffinity
+    match, no explicit pairs): the same physics, bit for bit, ~1.5x faster for the built-ins."""
+    import mujoco
+
+    ct = model.geom_contype.astype(np.int64)
+    ca = model.geom_conaffinity.astype(np.int64)
+    can = (ct[:, None] & ca[None, :]) | (ca[:, None] & ct[None, :])
+    if model.npair == 0 and not can.any() and model.nflex == 0:
+        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    return model
+
+
+def _matrix(M, n, name):
+    M = np.asarray(M, dtype=float)
+    if M.ndim == 1:
+        M = np.diag(M)
+    if M.shape != (n, n):
+        raise ValueError(f"{name} must be ({n}, {n}) or a diagonal of {n}, got shape {M.shape}")
+    return M
+
+
+def rollout_batch(system: System, X0, Z, workers: int = 2, record: bool = False,
+                  chunk_size: int = 512, progress=None, **tracker_options) -> RolloutResults:
+    """Track Z (n, m) from X0 (n, nx) with ``Tracker(system, **tracker_options)``."""
+    return Tracker(system, **tracker_options).rollout_batch(
+        X0, Z, workers=workers, record=record, chunk_size=chunk_size, progress=progress)
+
