@@ -14,6 +14,7 @@ import hashlib
 import json
 import math
 import os
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -274,7 +275,9 @@ class System:
                     f"system {self.name!r}: dynamics(x, u) must return {self.nx} entries, "
                     f"got shape {xdot.shape}"
                 )
-            self._cache["f"] = ca.Function(f"{self.name}_f", [x, u], [xdot])
+            # CasADi names must be identifiers; variants are named like "pendulum[mass_scale=2]"
+            fname = re.sub(r"_+", "_", re.sub(r"\W", "_", self.name)).strip("_")
+            self._cache["f"] = ca.Function(f"{fname}_f", [x, u], [xdot])
         return self._cache["f"]
 
     def xdot(self, x: Array, u: Array) -> Array:
@@ -311,6 +314,7 @@ class System:
         ``mass_scale`` multiplies every mass and inertia; ``timestep`` replaces the physics step.
         For robustness studies: the controller plans with the nominal model, MuJoCo runs this one.
         """
+        headless_gl()
         from dm_control import mjcf
 
         if _looks_like_xml(self.mjcf):
@@ -373,6 +377,12 @@ class System:
     def settings_hash(self) -> str:
         blob = json.dumps(self.settings(), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def headless_gl() -> None:
+    """Without a display, tell MuJoCo/dm_control not to try GLFW (we never render)."""
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        os.environ.setdefault("MUJOCO_GL", "disable")
 
 
 def _json_float(v: float):

@@ -70,13 +70,13 @@ def test_builtin_sizes_and_paper_layouts():
 
 
 def test_pendulum_validation_figures():
-    r = validate_system(get_system("pendulum"))
+    r = validate_system(get_system("pendulum"), oracle=0)
     assert r.derivative_max_rel_error <= 1e-6
     assert r.openloop_max_final_error <= 1e-6
 
 
 def test_vehicle_validation_figures():
-    r = validate_system(get_system("vehicle"))
+    r = validate_system(get_system("vehicle"), oracle=0)
     assert r.derivative_max_rel_error <= 1e-2
     assert r.openloop_max_final_error <= r.openloop_tol <= 0.1
 

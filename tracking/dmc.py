@@ -10,12 +10,14 @@ from __future__ import annotations
 import collections
 
 import numpy as np
-from dm_control import mujoco as dm_mujoco
-from dm_control.rl import control
-from dm_control.suite import base
-from dm_env import specs
 
-from optimal_control.system import System
+from optimal_control.system import System, headless_gl
+
+headless_gl()
+from dm_control import mujoco as dm_mujoco  # noqa: E402
+from dm_control.rl import control  # noqa: E402
+from dm_control.suite import base  # noqa: E402
+from dm_env import specs  # noqa: E402
 
 
 class SystemPhysics(dm_mujoco.Physics):

@@ -1,10 +1,15 @@
 """Physics validation of a System: does MuJoCo move the way the planning model says?
 
-Three checks (``trajmoe validate-system``):
+Four checks (``trajmoe validate-system``):
   (a) the MJCF compiles and its sizes agree with the spec;
   (b) at seeded random (x, u) in the system's box, the CasADi xdot against MuJoCo's (from
       ``mj_forward``; the map's ``state_rate`` turns qacc into the OCP state's derivative);
-  (c) open loop: one smooth control sequence, integrated by both over the system's horizon.
+  (c) open loop: one smooth control sequence, integrated by both over the system's horizon;
+  (d) oracle (``report.extra["oracle"]``): the OCP solved exactly (every cold start of
+      ``system.ocp.starts``, the cheapest converged solve kept) at the first n seeded validation
+      initial states, each solution tracked by the default ``Tracker`` in MuJoCo. Solves that
+      converge from no start are reported but not counted against the oracle; ok when at least
+      ``ORACLE_MIN_RATE`` of the converged ones succeed (all of them for n <= 1000).
 """
 
 from __future__ import annotations
@@ -16,6 +21,9 @@ import numpy as np
 
 from optimal_control.registry import check_system
 from optimal_control.system import System, wrap_angle
+
+#: the oracle check passes when at least this share of the converged exact solutions succeed
+ORACLE_MIN_RATE = 0.999
 
 
 @dataclass
@@ -142,13 +150,100 @@ def openloop_errors(system: System, n_sequences: int = 5, seed: int = 0) -> list
     return errors
 
 
+def exact_solutions(system: System, P: np.ndarray, transcription=None):
+    """Globally best exact solutions at initial states P (n, nx): every cold start of
+    ``system.ocp.starts`` with the OCP's transcription, the cheapest converged kept (as the
+    dataset generator's phase 0 does). Returns (Z (n, m) with NaN rows where no start
+    converged, converged (n,) bool, statuses (n, n_starts) str, cost (n,), goal (n,))."""
+    from optimal_control.ocp import Transcription
+    from optimal_control.solve import improves
+
+    tr = transcription if transcription is not None else Transcription(system)
+    starts = system.ocp.starts
+    n = len(P)
+    Z = np.full((n, system.trajectory_dim), np.nan)
+    cost = np.full(n, np.inf)
+    goal = np.full(n, -1, dtype=np.int64)
+    statuses = np.empty((n, len(starts)), dtype=object)
+    for i, x0 in enumerate(np.asarray(P, float)):
+        for s, (g, guess) in enumerate(starts):
+            r = tr.solve_cold(x0, g, guess)
+            statuses[i, s] = r.status
+            if r.converged and improves(r.cost, cost[i]):
+                Z[i], cost[i], goal[i] = r.z, r.cost, g
+    return Z, np.isfinite(cost), statuses, cost, goal
+
+
+def oracle_check(system: System, n: int = 20, seed: int = 0, workers: int = 2,
+                 tracker=None) -> dict:
+    """Check (d): exact OCP solutions at the first n seeded validation initial states, tracked
+    in MuJoCo with ``tracker`` (default ``Tracker(system)``). Returns the ``extra["oracle"]``
+    entry: ok, summary and the figures (n, converged, not_converged, success, success_rate,
+    min_rate, reasons, failures, not_converged_samples, seconds)."""
+    import time
+
+    from tracking.rollout import Tracker
+
+    t0 = time.perf_counter()
+    P = system.parameters("validation", n=n, seed=seed)
+    Z, conv, statuses, cost, goal = exact_solutions(system, P)
+    t_solve = time.perf_counter() - t0
+    tracker = Tracker(system) if tracker is None else tracker
+    idx = np.flatnonzero(conv)
+    res = tracker.rollout_batch(P[idx], Z[idx], workers=workers) if len(idx) else None
+    m = int(len(idx))
+    k = res.n_success if res is not None else 0
+    ok = m > 0 and k >= ORACLE_MIN_RATE * m - 1e-9
+    failures = []
+    if res is not None:
+        for j in np.flatnonzero(~res.success):
+            i = int(idx[j])
+            failures.append({
+                "sample": i, "x0": P[i].tolist(), "goal": int(goal[i]),
+                "tf": float(Z[i, -1]), "reason": str(res.reason[j]),
+                "error": _json_num(res.error[j]),
+                "final_state": [_json_num(v) for v in res.final_state[j]],
+            })
+    not_conv = [{"sample": int(i), "x0": P[i].tolist(),
+                 "statuses": [str(v) for v in statuses[i]]} for i in np.flatnonzero(~conv)]
+    summary = f"oracle_success {k}/{m}"
+    if m < n:
+        summary += f" ({n - m} of {n} solves converged from no start, not counted)"
+    if res is not None and k < m:
+        summary += " — failures: " + ", ".join(
+            f"{r} {c}" for r, c in sorted(res.counts().items()) if r != "ok")
+    if m == 0:
+        summary += " — no exact solution to track"
+    return {
+        "ok": bool(ok), "summary": summary, "n": int(n), "seed": int(seed),
+        "converged": m, "not_converged": int(n - m), "success": int(k),
+        "success_rate": float(k / m) if m else 0.0, "min_rate": ORACLE_MIN_RATE,
+        "reasons": res.counts() if res is not None else {},
+        "max_error": _json_num(float(np.max(res.error))) if m else None,
+        "success_tolerance": float(system.success_tolerance),
+        "failures": failures, "not_converged_samples": not_conv,
+        "solve_seconds": round(t_solve, 3),
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+
+
+def _json_num(v) -> float | None:
+    """A float for JSON: None for inf/NaN (json.dumps would write the non-standard Infinity)."""
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
 def validate_system(system: System, *, n: int = 1000, n_sequences: int = 5,
-                    seed: int = 0) -> PhysicsReport:
-    """Run checks (a)–(c); raises SystemDefinitionError if the MJCF does not compile or its sizes
-    disagree with the spec (check (a))."""
+                    seed: int = 0, oracle: int = 20, workers: int = 2) -> PhysicsReport:
+    """Run checks (a)–(d) (the oracle check (d) on ``oracle`` seeded validation states; 0 skips
+    it); raises SystemDefinitionError if the MJCF does not compile or its sizes disagree with
+    the spec (check (a))."""
     check_system(system)
     model = system.model()
     ol = openloop_errors(system, n_sequences=n_sequences, seed=seed)
+    extra = {}
+    if oracle > 0:
+        extra["oracle"] = oracle_check(system, n=oracle, seed=seed, workers=workers)
     return PhysicsReport(
         system=system.name,
         compiles=True,
@@ -163,4 +258,5 @@ def validate_system(system: System, *, n: int = 1000, n_sequences: int = 5,
         openloop_max_final_error=max(ol),
         openloop_tol=system.validation.openloop_tol,
         openloop_per_sequence=ol,
+        extra=extra,
     )
