@@ -1,0 +1,289 @@
+"""The training loop (minibatch Adam, early stopping on a held-out part) and its progress hook."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from moe.networks import Mixture, ScaledMLP
+from moe.scaling import Standardizer
+
+LossFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+History = list[dict[str, float | int | None]]
+
+
+@dataclass(frozen=True)
+class EpochReport:
+    """What the training loop reports after every epoch (to ``progress`` and to ``history_``).
+
+    Attributes:
+        stage: Which network is training, e.g. ``"snn"``, ``"classifier"``, ``"regressor 2/6"``,
+            ``"coupled"``, ``"retrain softmax"``.
+        epoch: 1-based epoch number.
+        max_epochs: Epoch budget of this stage.
+        train_loss: Mean training loss over the epoch's minibatches.
+        val_loss: Loss on the held-out part.
+        val_accuracy: Held-out accuracy (classifier only, else ``None``).
+        best_epoch: Epoch whose weights are kept so far.
+        done: True on the stage's last epoch (early stop or budget reached).
+    """
+
+    stage: str
+    epoch: int
+    max_epochs: int
+    train_loss: float
+    val_loss: float
+    val_accuracy: float | None
+    best_epoch: int
+    done: bool
+
+    def record(self) -> dict[str, float | int | None]:
+        """The per-epoch entry stored in ``history_``."""
+        return {k: v for k, v in asdict(self).items() if k in _RECORD_FIELDS}
+
+
+_RECORD_FIELDS = ("epoch", "train_loss", "val_loss", "val_accuracy")
+
+ProgressFn = Callable[[EpochReport], None]
+
+
+class TqdmProgress:
+    """A progress callback drawing one tqdm bar per training stage (used when ``verbose``).
+
+    The bar shows epochs against the stage's budget, the train and held-out loss, and the
+    held-out accuracy for the classifier. It closes when the stage stops early.
+    """
+
+    def __init__(self) -> None:
+        self._bar = None
+
+    def __call__(self, report: EpochReport) -> None:
+        if self._bar is None:
+            self._bar = tqdm(total=report.max_epochs, desc=report.stage, unit="epoch")
+        postfix = {"train": f"{report.train_loss:.4g}", "val": f"{report.val_loss:.4g}"}
+        if report.val_accuracy is not None:
+            postfix["acc"] = f"{report.val_accuracy:.3f}"
+        self._bar.set_postfix(postfix, refresh=False)
+        self._bar.update(1)
+        if report.done:
+            self._bar.close()
+            self._bar = None
+
+
+def smooth_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """SmoothL1 (Huber, delta = 1) averaged over all entries."""
+    return nn.functional.smooth_l1_loss(pred, target, beta=1.0)
+
+
+def cross_entropy(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy of logits ``(n, k)`` against integer labels ``(n,)``."""
+    return nn.functional.cross_entropy(logits, labels)
+
+
+def holdout_mask(
+    n: int, fraction: float, rng: np.random.Generator, groups: np.ndarray | None = None
+) -> np.ndarray:
+    """Mark a random ``fraction`` of the samples (at least one, never all) as held out.
+
+    With ``groups`` the split is stratified: every group of at least two samples keeps at least
+    one sample on each side, so each expert has data to train on and to stop early with.
+
+    Returns:
+        Boolean mask of shape ``(n,)``, True for held-out samples.
+    """
+    groups = np.zeros(n, dtype=np.int64) if groups is None else groups
+    held_out = np.zeros(n, dtype=bool)
+    for g in np.unique(groups):
+        rows = rng.permutation(np.flatnonzero(groups == g))
+        n_val = min(max(1, round(fraction * len(rows))), len(rows) - 1)
+        held_out[rows[:n_val]] = True
+    return held_out
+
+
+@contextmanager
+def torch_session(seed: int, n_threads: int) -> Iterator[torch.Generator]:
+    """Seed torch for weight initialisation and run with ``n_threads`` threads.
+
+    The caller's global torch RNG state and thread count are restored on exit. Yields a local
+    generator (seeded with ``seed``) for minibatch shuffling.
+    """
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(n_threads)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            yield torch.Generator().manual_seed(seed)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _progressed(key: tuple[float, ...], best: tuple[float, ...], tol: float) -> bool:
+    """Whether ``key`` beats ``best`` (lexicographic, lower is better, the last entry a loss)
+    by more than the relative ``tol`` in that loss."""
+    *head, loss = key
+    *best_head, best_loss = best
+    return head < best_head or (head == best_head and loss < best_loss * (1 - tol))
+
+
+def _f32(x: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(x, dtype=torch.float32)
+
+
+@dataclass(frozen=True)
+class Trainer:
+    """Trains the networks of one estimator with one set of optimisation settings.
+
+    Attributes:
+        max_epochs: Epoch budget of every stage.
+        batch_size: Minibatch size, or ``"auto"`` (see :meth:`batch_for`).
+        lr: Adam learning rate.
+        patience: Stop after this many epochs without held-out progress.
+        tol: Relative decrease of the best held-out loss that counts as progress.
+        n_threads: Torch threads while training.
+        progress: Called with an :class:`EpochReport` after every epoch.
+    """
+
+    max_epochs: int
+    batch_size: int | str
+    lr: float
+    patience: int
+    tol: float
+    n_threads: int
+    progress: ProgressFn | None
+
+    def batch_for(self, n_train: int) -> int:
+        """Minibatch size for ``n_train`` samples.
+
+        ``"auto"`` aims at 32 steps per epoch, clipped to [32, 1024] samples: small sets get
+        enough Adam steps per epoch, large sets get batches big enough that an epoch is cheap.
+        """
+        if self.batch_size == "auto":
+            size = min(1024, max(32, math.ceil(n_train / 32)))
+        else:
+            size = int(self.batch_size)
+        return min(size, n_train)
+
+    def regressor(
+        self,
+        P: np.ndarray,
+        Z: np.ndarray,
+        held_out: np.ndarray,
+        hidden: tuple[int, ...],
+        seed: int,
+        stage: str,
+    ) -> tuple[ScaledMLP, History]:
+        """Fit a regressor ``P (n, d) -> Z (n, m)`` with its own scalers (SmoothL1)."""
+        in_scaler, out_scaler = Standardizer.fit(P), Standardizer.fit(Z)
+        X, Y = _f32(in_scaler.transform(P)), _f32(out_scaler.transform(Z))
+        with torch_session(seed, self.n_threads) as generator:
+            module = ScaledMLP((P.shape[1], *hidden, Z.shape[1]), in_scaler, out_scaler)
+            history = self._fit(module.net, smooth_l1, X, Y, held_out, generator, stage)
+        return module, history
+
+    def classifier(
+        self,
+        P: np.ndarray,
+        labels: np.ndarray,
+        held_out: np.ndarray,
+        hidden: tuple[int, ...],
+        n_classes: int,
+        seed: int,
+    ) -> tuple[ScaledMLP, History]:
+        """Fit a classifier on ``labels`` (n,): cross-entropy, stopping on held-out accuracy."""
+        in_scaler = Standardizer.fit(P)
+        X, y = _f32(in_scaler.transform(P)), torch.as_tensor(labels)
+        with torch_session(seed, self.n_threads) as generator:
+            module = ScaledMLP((P.shape[1], *hidden, n_classes), in_scaler, None)
+            history = self._fit(
+                module.net, cross_entropy, X, y, held_out, generator, "classifier", accuracy=True
+            )
+        return module, history
+
+    def mixture(
+        self,
+        build: Callable[[], Mixture],
+        P: np.ndarray,
+        Z: np.ndarray,
+        held_out: np.ndarray,
+        seed: int,
+        stage: str,
+    ) -> tuple[Mixture, History]:
+        """Fit the :class:`Mixture` made by ``build`` through its blended output (SmoothL1 on
+        standardised Z). ``build`` runs inside the seeded session so new weights are seeded."""
+        with torch_session(seed, self.n_threads) as generator:
+            mixture = build()
+            Y = _f32(mixture.target_scaler.transform(Z))
+            history = self._fit(mixture, smooth_l1, _f32(P), Y, held_out, generator, stage)
+        return mixture, history
+
+    def _fit(
+        self,
+        module: nn.Module,
+        loss_fn: LossFn,
+        X: torch.Tensor,
+        Y: torch.Tensor,
+        held_out: np.ndarray,
+        generator: torch.Generator,
+        stage: str,
+        *,
+        accuracy: bool = False,
+    ) -> History:
+        """Train ``module`` on ``X[~held_out] -> Y[~held_out]``; restore the best epoch's weights.
+
+        The best epoch has the lowest held-out loss or, with ``accuracy``, the highest held-out
+        accuracy (ties broken by the loss). Training stops after ``patience`` epochs without
+        progress: a higher accuracy, or a loss below ``(1 - tol)`` times the best one.
+        """
+        mask = torch.as_tensor(held_out)
+        X_train, Y_train, X_val, Y_val = X[~mask], Y[~mask], X[mask], Y[mask]
+        n = len(X_train)
+        batch = self.batch_for(n)
+        params = [p for p in module.parameters() if p.requires_grad]
+        optimizer = torch.optim.Adam(params, lr=self.lr, fused=True)  # ~2x faster steps on CPU
+        best_key: tuple[float, ...] | None = None
+        best_state: dict[str, torch.Tensor] = {}
+        best_epoch = last_progress = 0
+        history: History = []
+        for epoch in range(1, self.max_epochs + 1):
+            module.train()
+            order = torch.randperm(n, generator=generator)
+            X_epoch, Y_epoch = X_train[order], Y_train[order]  # one gather, then cheap slices
+            total = 0.0
+            for start in range(0, n, batch):
+                xb, yb = X_epoch[start : start + batch], Y_epoch[start : start + batch]
+                for p in params:  # cheaper than optimizer.zero_grad on these small nets
+                    p.grad = None
+                loss = loss_fn(module(xb), yb)
+                loss.backward()
+                optimizer.step()
+                total += loss.item() * len(xb)
+            module.eval()
+            with torch.inference_mode():
+                out = module(X_val)
+                val_loss = loss_fn(out, Y_val).item()
+                val_acc = (out.argmax(1) == Y_val).double().mean().item() if accuracy else None
+            key = (val_loss,) if val_acc is None else (-val_acc, val_loss)
+            if best_key is None or _progressed(key, best_key, self.tol):
+                last_progress = epoch
+            if best_key is None or key < best_key:
+                best_key, best_epoch = key, epoch
+                best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+            done = epoch - last_progress >= self.patience or epoch == self.max_epochs
+            report = EpochReport(
+                stage, epoch, self.max_epochs, total / n, val_loss, val_acc, best_epoch, done
+            )
+            history.append(report.record())
+            if self.progress is not None:
+                self.progress(report)
+            if done:
+                break
+        module.load_state_dict(best_state)
+        module.eval()
+        return history
