@@ -13,7 +13,9 @@ import sys
 
 from optimal_control.errors import TrajmoeError
 
-COMMAND_MODULES = ("eval.cmd_systems",)
+COMMAND_MODULES = (
+    "eval.cmd_systems", "eval.cmd_data", "eval.cmd_train", "eval.cmd_experiments", "eval.cmd_rl",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,6 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     except TrajmoeError as exc:
         print(f"trajmoe {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `trajmoe systems | head`
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print(f"trajmoe {args.command}: interrupted; rerun the same command to resume",
               file=sys.stderr)

@@ -6,7 +6,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from test_tracking_ocp import solve_ocp  # noqa: E402
+from references import solve_ocp  # noqa: E402
 
 import tracking  # noqa: E402
 from optimal_control.systems import pendulum, vehicle  # noqa: E402

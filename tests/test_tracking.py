@@ -7,7 +7,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from test_tracking_ocp import solve_ocp  # noqa: E402
+from references import solve_ocp  # noqa: E402
 
 import tracking  # noqa: E402
 from optimal_control.systems import pendulum, vehicle  # noqa: E402
@@ -25,7 +25,7 @@ def car():
 
 @pytest.fixture(scope="module")
 def pend_refs(pend):
-    """Swing-ups solved with a small Opti: to pi, to 3 pi (unwrapped) and to -pi."""
+    """Exact swing-ups: to pi, to 3 pi (unwrapped) and to -pi."""
     cases = [((0.3, 0.0), 1), ((5.8, 1.0), 2), ((1.0, -1.5), 0)]
     X0 = np.array([c[0] for c in cases])
     Z = np.stack([solve_ocp(pend, np.array(x0), g) for x0, g in cases])

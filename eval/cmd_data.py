@@ -1,0 +1,130 @@
+"""``trajmoe generate`` and ``trajmoe dataset info``."""
+
+from __future__ import annotations
+
+import json
+import math
+
+from optimal_control.errors import TrajmoeError
+
+
+def register(sub) -> None:
+    g = sub.add_parser(
+        "generate",
+        help="solve the OCPs of a system's training or validation set into a dataset directory",
+        description="Solve the OCP of every sample (all cold starts, then neighbour sweeps until "
+        "no sample improves) and store the globally best trajectories. Rerun the same command "
+        "after an interruption to resume.",
+    )
+    g.add_argument("system", help="registered system name, or path/to/file.py[:factory]")
+    g.add_argument("--out", required=True, metavar="DIR", help="dataset directory")
+    g.add_argument("--split", default="train", choices=("train", "validation"))
+    g.add_argument("--n", type=int, default=None,
+                   help="number of samples (default: the system's full split)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--workers", type=int, default=None,
+                   help="parallel worker processes (local, default 1) or Ray CPUs (default: all "
+                   "of the cluster)")
+    g.add_argument("--backend", default="local", choices=("local", "ray"))
+    g.add_argument("--address", default=None,
+                   help="Ray cluster address (with --backend ray; default: start a local one)")
+    g.add_argument("--neighbours", type=int, default=8,
+                   help="neighbours each sample is re-solved from in a sweep (default 8)")
+    g.add_argument("--max-sweeps", type=int, default=6)
+    g.add_argument("--cold-fraction", type=float, default=None,
+                   help="share of samples solved from every cold start (default: all when "
+                   "n <= 10000, else a seeded subset of 10000); the rest start warm from the "
+                   "nearest of them")
+    g.add_argument("--no-codegen", action="store_true",
+                   help="do not compile the NLP functions with gcc (slower)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.set_defaults(func=cmd_generate)
+
+    d = sub.add_parser("dataset", help="inspect datasets")
+    dsub = d.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
+    info = dsub.add_parser("info", help="counts, failures, class shares, tf statistics")
+    info.add_argument("dir", metavar="DIR")
+    info.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    info.add_argument("--no-verify", action="store_true", help="skip checksum verification")
+    info.add_argument("--audit", type=int, default=0, metavar="K",
+                      help="also check global optimality on K seeded random samples (every cold "
+                      "start and a warm re-solve from each of the 8 nearest neighbours)")
+    info.set_defaults(func=cmd_info)
+
+
+def cmd_generate(args) -> int:
+    from optimal_control.generate import generate
+
+    ds = generate(
+        args.system, args.out, split=args.split, n=args.n, seed=args.seed,
+        workers=args.workers, backend=args.backend, address=args.address,
+        neighbours=args.neighbours, max_sweeps=args.max_sweeps,
+        cold_fraction=args.cold_fraction, jit=not args.no_codegen,
+        progress=not args.quiet,
+    )
+    print(format_info(ds.info()))
+    return 0
+
+
+def cmd_info(args) -> int:
+    from optimal_control.dataset import load_dataset
+
+    ds = load_dataset(args.dir, verify=not args.no_verify)
+    info = ds.info()
+    if args.audit:
+        import numpy as np
+
+        from optimal_control.solve import audit
+
+        if args.audit < 0:
+            raise TrajmoeError(f"--audit must be >= 0, got {args.audit}")
+        rng = np.random.default_rng(0)
+        idx = np.sort(rng.permutation(len(ds))[: args.audit])
+        info["audit"] = audit(ds, idx, k=8, progress=not args.json)
+    if args.json:
+        print(json.dumps(info, indent=1, sort_keys=True, default=_jsonable))
+    else:
+        print(format_info(info))
+    return 0
+
+
+def _jsonable(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    raise TypeError(type(v).__name__)
+
+
+def format_info(i: dict) -> str:
+    lines = [
+        f"dataset {i['directory']}: {i['system']} {i['split']} seed {i['seed']} "
+        f"(settings {i['settings_hash']}, content {i['manifest_hash']})",
+        f"  samples    {i['samples']}, converged {i['converged']} "
+        f"({100 * i['converged_fraction']:.2f}%)",
+    ]
+    if i["failures_by_status"]:
+        lines.append("  failures   " + ", ".join(f"{k}: {v}" for k, v in
+                                                 sorted(i["failures_by_status"].items())))
+    lines.append("  classes    " + "  ".join(
+        f"{k}: {c} ({100 * s:.1f}%)" for k, (c, s) in
+        enumerate(zip(i["class_counts"], i["class_shares"], strict=True))))
+    lines.append(f"  tf         {i['tf_mean']:.3f} ± {i['tf_std']:.3f} s "
+                 f"(min {i['tf_min']:.3f}, max {i['tf_max']:.3f}); mean cost {i['cost_mean']:.4f}")
+    sw = ", ".join(f"{s.get('sweep', s['phase'])}: {s['improved']} improved"
+                   for s in i["sweeps"]) or "none"
+    if i.get("cold_samples") is not None and i["cold_samples"] < i["samples"]:
+        lines.append(f"  cold       all starts on a seeded subset of {i['cold_samples']} "
+                     f"samples; "
+                     f"{i['best_from_fill']} filled warm from their nearest")
+    lines.append(f"  sweeps     {sw}; best found by a sweep: {i['best_from_sweep']}")
+    if "audit" in i:
+        a = i["audit"]
+        lines.append(f"  audit      {a['optimal']}/{a['checked']} samples globally optimal "
+                     f"({100 * a['fraction']:.2f}%): no cold start nor warm re-solve from the 8 "
+                     f"nearest neighbours is cheaper" + (f"; cheaper found at {a['cheaper'][:10]}"
+                                                         if a["cheaper"] else ""))
+    wt = i.get("wall_time_s")
+    lines.append(f"  wall time  {wt:.1f} s" if isinstance(wt, (int, float)) else "  wall time  ?")
+    return "\n".join(lines)
+
+
+__all__ = ["register", "TrajmoeError"]

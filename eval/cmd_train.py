@@ -1,0 +1,96 @@
+"""``trajmoe train``: fit an SNN or a MoE on a dataset and save it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from optimal_control.errors import TrajmoeError
+
+CLUSTERINGS = ("custom", "kmeans", "pca-kmeans", "random")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="fit an SNN or a mixture of experts on a dataset",
+        description="Fit a model on the converged samples of a dataset (`trajmoe generate`) and "
+        "save it with its scalers, settings, seed and the dataset's hash. Sizes default to the "
+        "paper's for the system (pendulum: SNN (300,), classifier (50,), regressors (20,); "
+        "vehicle: SNN (200, 200), classifier (500,), regressors scaled:500).",
+    )
+    p.add_argument("--data", required=True, type=Path, help="training dataset directory")
+    p.add_argument("--out", required=True, type=Path, help="model directory to write")
+    p.add_argument("--model", choices=("snn", "moe"), default="moe", help="[moe]")
+    p.add_argument("--clustering", choices=CLUSTERINGS, default="custom",
+                   help="how experts are formed; custom = the system's expert labels [custom]")
+    p.add_argument("--k", type=int, help="number of experts [the system's n_experts]")
+    p.add_argument("--retrain", choices=("none", "argmax", "softmax"), default="none",
+                   help="retraining after individual training [none]")
+    p.add_argument("--eps", type=float, default=1.0, help="softmax temperature [1.0]")
+    p.add_argument("--hidden", type=str, help="SNN hidden widths, e.g. 300 or 200,200")
+    p.add_argument("--classifier-hidden", type=str, help="classifier hidden widths, e.g. 50")
+    p.add_argument("--regressor-hidden", type=str,
+                   help="regressor hidden widths, e.g. 20, or scaled:H")
+    p.add_argument("--max-epochs", type=int, help="epoch budget of each stage")
+    p.add_argument("--seed", type=int, default=0, help="[0]")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing model")
+    p.set_defaults(func=cmd_train)
+
+
+def _widths(text: str | None, flag: str):
+    if text is None:
+        return None
+    if text.startswith("scaled:"):
+        return text
+    try:
+        return tuple(int(t) for t in text.split(","))
+    except ValueError:
+        raise TrajmoeError(f"{flag} must be comma-separated ints, got {text!r}") from None
+
+
+def cmd_train(args) -> int:
+    from moe import MoEError
+
+    from eval.experiment import ExperimentConfig, ModelSpec, fit_or_load
+    from optimal_control.dataset import load_dataset
+
+    if args.out.exists() and not args.overwrite:
+        raise TrajmoeError(f"{args.out} exists; pass --overwrite to replace it")
+    if args.k is not None and args.k < 1:
+        raise TrajmoeError(f"--k must be >= 1, got {args.k}")
+    train = load_dataset(args.data)
+    system = train.system
+    try:
+        defaults = ExperimentConfig.load(system.name).models
+    except TrajmoeError:
+        defaults = []
+    base = next((m.params for m in defaults if m.model == args.model), {})
+    params = {k: v for k, v in base.items() if k in ("hidden", "classifier_hidden",
+                                                     "regressor_hidden")}
+    if args.model == "moe":
+        params.update(clustering=args.clustering, k=args.k or system.n_experts,
+                      retrain=args.retrain, eps=args.eps)
+    for key, flag in (("hidden", "--hidden"), ("classifier_hidden", "--classifier-hidden"),
+                      ("regressor_hidden", "--regressor-hidden")):
+        w = _widths(getattr(args, key), flag)
+        if w is not None:
+            params[key] = w
+    if args.max_epochs is not None:
+        params["max_epochs"] = args.max_epochs
+    params["verbose"] = True
+    spec = ModelSpec(id=args.out.name, model=args.model, params=params)
+    t0 = time.perf_counter()
+    try:
+        model, _ = fit_or_load(spec, system, train, args.out, args.seed, overwrite=args.overwrite)
+    except MoEError as exc:
+        raise TrajmoeError(str(exc)) from None
+    summary = {"model": str(args.out), "kind": args.model, "samples": int(train.converged.sum()),
+               "seconds": round(time.perf_counter() - t0, 1)}
+    if args.model == "moe":
+        summary["experts"] = model.n_experts
+        summary["classifier_held_out_accuracy"] = model.classifier_accuracy_
+    print(json.dumps(summary))
+    return 0

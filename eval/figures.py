@@ -1,0 +1,80 @@
+"""PNG figures of an experiment (matplotlib, headless)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def predicted_state_map(axes_values: tuple[np.ndarray, np.ndarray], maps: dict[str, np.ndarray],
+                        path: Path, *, xlabel: str, ylabel: str, what: str) -> Path:
+    """One heat map per model of a predicted scalar over a 2-D parameter grid (paper Fig. 1b/1d).
+
+    ``maps[id]`` has shape (len(axes_values[1]), len(axes_values[0])).
+    """
+    fig, axs = plt.subplots(1, len(maps), figsize=(5 * len(maps), 4), squeeze=False)
+    a, b = axes_values
+    vmin = min(float(np.nanmin(m)) for m in maps.values())
+    vmax = max(float(np.nanmax(m)) for m in maps.values())
+    for ax, (name, m) in zip(axs[0], maps.items(), strict=True):
+        im = ax.pcolormesh(a, b, m, shading="auto", cmap="twilight_shifted", vmin=vmin, vmax=vmax)
+        ax.set_title(f"{name}: predicted {what}")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        fig.colorbar(im, ax=ax)
+    return _save(fig, path)
+
+
+def clustered_samples(P: np.ndarray, labelings: dict[str, np.ndarray], path: Path, *,
+                      xlabel: str, ylabel: str) -> Path:
+    """Training parameters coloured by cluster, one panel per clustering (paper Fig. 1c)."""
+    fig, axs = plt.subplots(1, len(labelings), figsize=(4.5 * len(labelings), 4), squeeze=False)
+    for ax, (name, lab) in zip(axs[0], labelings.items(), strict=True):
+        ax.scatter(P[:, 0], P[:, 1], c=lab, cmap="tab10", s=6, vmin=0, vmax=9)
+        ax.set_title(f"{name} ({len(np.unique(lab))} clusters)")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+    return _save(fig, path)
+
+
+def final_state_errors(errors: dict[str, np.ndarray], tolerance: float, path: Path) -> Path:
+    """Distribution of the tracked final-state error per model (paper Fig. 3b), log scale."""
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(errors)), 4))
+    names = list(errors)
+    data = [np.clip(np.nan_to_num(errors[n], nan=1e3, posinf=1e3), 1e-6, 1e3) for n in names]
+    ax.boxplot(data, showfliers=True, flierprops={"markersize": 2})
+    ax.set_xticks(range(1, len(names) + 1), names, rotation=30, ha="right")
+    ax.set_yscale("log")
+    ax.axhline(tolerance, color="tab:red", lw=1, ls="--", label=f"success tolerance {tolerance:g}")
+    ax.set_ylabel("final-state error after tracking")
+    ax.legend(loc="upper right")
+    return _save(fig, path)
+
+
+def success_bars(rows: list[dict], path: Path, *, title: str) -> Path:
+    """Success count per model beside the paper's and the oracle's."""
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)), 4))
+    x = np.arange(len(rows))
+    ours = [r["success"] for r in rows]
+    paper = [r.get("paper_success") or 0 for r in rows]
+    ax.bar(x - 0.2, ours, 0.4, label="trajmoe")
+    ax.bar(x + 0.2, paper, 0.4, label="paper", alpha=0.6)
+    if rows:
+        ax.axhline(rows[0]["oracle_success"], color="k", lw=1, ls=":", label="oracle")
+    ax.set_xticks(x, [r["id"] for r in rows], rotation=30, ha="right")
+    ax.set_ylabel(f"success out of {rows[0]['n'] if rows else 0}")
+    ax.set_title(title)
+    ax.legend(loc="lower right")
+    return _save(fig, path)

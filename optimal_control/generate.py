@@ -1,0 +1,414 @@
+"""Dataset generation: the driver behind ``trajmoe generate``.
+
+Deterministic, resumable, parallel. The work directory ``DIR/.work`` holds ``run.json`` (what is
+being generated: a rerun must ask for the same thing) and one sub-directory per phase (cold
+starts, then sweeps) with one atomically written shard per task, plus ``phase-XX.json`` once a
+phase is complete. A rerun after a kill skips every finished shard and phase. The final shards
+and ``manifest.json`` (written last, the commit point) replace the work directory.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import shutil
+import sys
+import time
+from importlib import metadata
+
+import numpy as np
+
+from optimal_control import dataset as ds_mod
+from optimal_control import solve
+from optimal_control.dataset import DatasetError, atomic_write_json, write_arrays
+from optimal_control.errors import TrajmoeError
+from optimal_control.ocp import COLD_OPTIONS, WARM_OPTIONS
+
+WORK = ".work"
+AUTO_COLD_SAMPLES = 10_000
+STATE_KEYS = ("z", "lam_x", "lam_g", "cost", "goal", "start", "converged", "source_sweep",
+              "source_neighbour", "changed", "n_warm", "warm_iterations", "warm_failed",
+              "warm_time", "start_status", "start_iterations", "start_cost", "start_time")
+
+
+def default_shard_size(n: int) -> int:
+    """Rows per shard: a function of n only (never of the worker count)."""
+    return int(min(500, max(16, math.ceil(n / 24))))
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("trajmoe", "casadi", "numpy", "scipy", "pyarrow", "scikit-learn"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+class _Progress:
+    def __init__(self, enabled: bool, total: int, desc: str, initial: int = 0):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, desc=desc, unit="sample",
+                            dynamic_ncols=True, file=sys.stderr, smoothing=0.05)
+
+    def update(self, k: int, **postfix):
+        if self.bar is not None:
+            self.bar.update(k)
+            if postfix:
+                self.bar.set_postfix(postfix, refresh=False)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def generate(spec: str, out: str, *, split: str = "train", n: int | None = None, seed: int = 0,
+             workers: int | None = 1, backend: str = "local", address: str | None = None,
+             neighbours: int = 8, max_sweeps: int = 6, shard_size: int | None = None,
+             cold_fraction: float | None = None, fill_neighbours: int = 4,
+             jit: bool = True, progress: bool = True):
+    """Generate (or resume, or find complete) the dataset of system ``spec`` into ``out``.
+
+    ``cold_fraction``: share of the samples solved from every cold start (default: all when
+    n <= 10,000, else a seeded subset of 10,000); the others are first solved warm from their
+    ``fill_neighbours`` nearest cold-solved samples (all cold starts when none converges), then
+    everything is swept.
+
+    Returns the loaded Dataset. Raises TrajmoeError for user errors (unknown system, bad
+    arguments, a directory that holds something else).
+    """
+    from optimal_control.backends import make_backend
+    from optimal_control.registry import get_system
+
+    if split not in ("train", "validation"):
+        raise TrajmoeError(f"--split must be train or validation, got {split!r}")
+    if n is not None and n < 1:
+        raise TrajmoeError(f"--n must be >= 1, got {n}")
+    if workers is None:  # local: 1 process; ray: every CPU of the cluster
+        workers = 1 if backend == "local" else 0
+    elif workers < 1:
+        raise TrajmoeError(f"--workers must be >= 1, got {workers}")
+    if neighbours < 0 or max_sweeps < 0:
+        raise TrajmoeError("--neighbours and --max-sweeps must be >= 0")
+    system = get_system(spec)
+    backend_obj = make_backend(backend, workers, address)  # validates before anything is written
+    P = np.asarray(system.parameters(split, n, seed), dtype=float)
+    n = len(P)
+    shard_size = int(shard_size or default_shard_size(n))
+    if cold_fraction is None:
+        cold_fraction = min(1.0, AUTO_COLD_SAMPLES / n)
+    if not 0.0 < cold_fraction <= 1.0:
+        raise TrajmoeError(f"--cold-fraction must be in (0, 1], got {cold_fraction}")
+    partial = cold_fraction < 1.0
+    n_shards = math.ceil(n / shard_size)
+    config = {
+        "system": system.name, "system_spec": spec, "settings_hash": system.settings_hash(),
+        "split": split, "n": n, "seed": int(seed),
+        "generator": {"neighbours": int(neighbours), "max_sweeps": int(max_sweeps),
+                      "shard_size": shard_size, "improve_rtol": solve.IMPROVE_RTOL,
+                      "cold_fraction": float(cold_fraction),
+                      "fill_neighbours": int(fill_neighbours) if partial else None,
+                      "codegen": bool(jit)},
+    }
+    out = os.fspath(out)
+    work = os.path.join(out, WORK)
+    run_path = os.path.join(work, "run.json")
+    if os.path.exists(os.path.join(out, ds_mod.MANIFEST)):
+        manifest = ds_mod.read_manifest(out)
+        if _same(manifest, config):
+            shutil.rmtree(work, ignore_errors=True)  # a kill between manifest and cleanup
+            return ds_mod.load_dataset(out, system=system)
+        raise DatasetError(
+            f"{out!r} already holds a different dataset ({manifest['system']} {manifest['split']} "
+            f"n={manifest['n']} seed={manifest['seed']}); choose another --out or delete it")
+    lock = _lock(work, out) if os.path.isdir(work) else None  # one writer per directory
+    if os.path.exists(run_path):
+        with open(run_path, encoding="utf-8") as fh:
+            previous = json.load(fh)
+        if not _same(previous, config):
+            raise DatasetError(
+                f"{out!r} holds an unfinished run of something else ({previous['system']} "
+                f"{previous['split']} n={previous['n']} seed={previous['seed']}); rerun that "
+                f"command to finish it, or choose another --out")
+    elif os.path.isdir(out) and os.listdir(out):
+        raise DatasetError(f"{out!r} exists and is not a trajmoe dataset directory; "
+                           f"choose an empty or new --out")
+    os.makedirs(work, exist_ok=True)
+    if lock is None:  # held until this function returns or the process dies
+        lock = _lock(work, out)
+    if not os.path.exists(run_path):
+        atomic_write_json(run_path, config)
+    for root, _, files in os.walk(out):  # leftovers of writes a kill interrupted
+        for fname in files:
+            if fname.startswith(".tmp-"):
+                os.unlink(os.path.join(root, fname))
+
+    library = None
+    if jit:
+        from optimal_control.ocp import compile_library
+
+        library = compile_library(system)
+    clock = _Clock(work)
+    shards = [np.arange(s * shard_size, min(n, (s + 1) * shard_size)) for s in range(n_shards)]
+    subset = solve.cold_subset(n, cold_fraction, seed)
+    plan = _Plan(subset, fill_neighbours, partial)
+
+    with backend_obj as be:
+        state = None
+        phase = 0
+        sweeps = []
+        fill_summary = None
+        while True:
+            summary_path = os.path.join(work, f"phase-{phase:02d}.json")
+            pdir = os.path.join(work, f"phase-{phase:02d}")
+            if os.path.exists(summary_path):
+                with open(summary_path, encoding="utf-8") as fh:
+                    summary = json.load(fh)
+                state = None  # loaded lazily when the next phase needs it
+            else:
+                if phase > 0 and state is None:
+                    state = _load_phase(os.path.join(work, f"phase-{phase - 1:02d}"), shards)
+                summary = _run_phase(be, phase, spec, library, P, shards, state, system,
+                                     neighbours, pdir, clock, progress, plan)
+                atomic_write_json(summary_path, summary)
+                state = None
+            kind = plan.kind(phase)
+            if kind == "sweep":
+                sweeps.append(summary)
+            elif kind == "fill":
+                fill_summary = summary
+            n_sweeps = phase - (1 if partial else 0)
+            if kind == "sweep" and (n_sweeps >= max_sweeps or summary["improved"] == 0):
+                break
+            if kind != "sweep" and max_sweeps == 0 and (kind == "fill" or not partial):
+                break
+            phase += 1
+        final_dir = os.path.join(work, f"phase-{phase:02d}")
+        state = _load_phase(final_dir, shards)
+        cold = _load_phase(os.path.join(work, "phase-00"), shards, ("converged",))
+        manifest = _finalize(out, system, config, P, shards, state, sweeps, clock, backend,
+                             be.workers, library, int(cold["converged"].sum()),
+                             int(subset.sum()), fill_summary)
+    shutil.rmtree(work, ignore_errors=True)
+    del manifest
+    return ds_mod.load_dataset(out, system=system)
+
+
+def _lock(work: str, out: str):
+    """An exclusive lock on the work directory (released by the OS when the process dies)."""
+    import fcntl
+
+    fh = open(os.path.join(work, "lock"), "a+")  # noqa: SIM115
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise DatasetError(f"another `trajmoe generate` is writing {out!r}; wait for it or stop "
+                           f"it first") from None
+    return fh
+
+
+class _Plan:
+    def __init__(self, subset, fill_k, partial):
+        self.subset, self.fill_k, self.partial = subset, fill_k, partial
+
+    def kind(self, phase: int) -> str:
+        if phase == 0:
+            return "cold"
+        if phase == 1 and self.partial:
+            return "fill"
+        return "sweep"
+
+
+def _same(a: dict, b: dict) -> bool:
+    keys = ("system", "settings_hash", "split", "n", "seed", "generator")
+    return all(a.get(k) == b.get(k) for k in keys)
+
+
+class _Clock:
+    """Wall time accumulated over every session of a run (survives kills)."""
+
+    def __init__(self, work: str):
+        self.path = os.path.join(work, "elapsed.json")
+        self.base = 0.0
+        if os.path.exists(self.path):
+            try:
+                with open(self.path, encoding="utf-8") as fh:
+                    self.base = float(json.load(fh)["elapsed_s"])
+            except (OSError, ValueError, KeyError):
+                self.base = 0.0
+        self.t0 = time.time()
+
+    def total(self) -> float:
+        return self.base + time.time() - self.t0
+
+    def save(self):
+        atomic_write_json(self.path, {"elapsed_s": self.total()})
+
+
+def _shard_path(pdir: str, s: int) -> str:
+    return os.path.join(pdir, f"shard-{s:05d}.parquet")
+
+
+def _load_phase(pdir: str, shards, keys=STATE_KEYS) -> dict:
+    parts = [ds_mod.parquet_to_arrays(_shard_path(pdir, s), list(keys)) for s in range(len(shards))]
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
+
+
+def _shard_ok(path: str, rows: np.ndarray) -> bool:
+    if not os.path.exists(path):
+        return False
+    try:
+        idx = ds_mod.parquet_to_arrays(path, ["index"])["index"]
+    except Exception:
+        return False
+    return np.array_equal(idx, rows)
+
+
+def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock, progress,
+               plan):
+    os.makedirs(pdir, exist_ok=True)
+    todo = [s for s, rows in enumerate(shards) if not _shard_ok(_shard_path(pdir, s), rows)]
+    done_rows = sum(len(shards[s]) for s in range(len(shards)) if s not in set(todo))
+    kind = plan.kind(phase)
+    if kind == "cold":
+        def tasks():
+            for s in todo:
+                rows = shards[s]
+                yield {"phase": 0, "kind": "cold", "spec": spec, "library": library,
+                       "indices": rows, "P": P[rows], "solve_mask": plan.subset[rows]}
+        total = len(P)
+        desc = "cold starts" if not plan.partial else (
+            f"cold starts ({int(plan.subset.sum())} samples)")
+    elif kind == "fill":
+        def tasks():
+            for s in todo:
+                rows = shards[s]
+                yield {"phase": phase, "kind": "fill", "spec": spec, "library": library,
+                       "indices": rows, "P": P[rows],
+                       "state": {key: prev[key][rows] for key in STATE_KEYS},
+                       "fill_mask": ~plan.subset[rows],
+                       "candidates": solve.fill_candidates(system, P, plan.subset, prev, rows,
+                                                           plan.fill_k)}
+        total = len(P)
+        desc = "fill from cold neighbours"
+    else:
+        nbrs = solve.neighbour_graph(system, P, k)
+
+        def tasks():
+            for s in todo:
+                rows = shards[s]
+                yield {"phase": phase, "spec": spec, "library": library, "indices": rows,
+                       "P": P[rows], "state": {key: prev[key][rows] for key in STATE_KEYS},
+                       "candidates": solve.sweep_candidates(prev, nbrs, rows)}
+        total = len(P)
+        desc = f"sweep {phase - (1 if plan.partial else 0)}"
+    bar = _Progress(progress, total, desc, initial=done_rows)
+    failed = improved = solves = 0
+    t0 = time.time()
+    for res in be.imap_unordered(solve.run_task, tasks()):
+        s = int(res["index"][0]) // len(shards[0])
+        cols = {"index": res["index"], **{key: res[key] for key in STATE_KEYS}}
+        write_arrays(_shard_path(pdir, s), cols)
+        clock.save()
+        if kind == "cold":
+            failed += int((~res["converged"] & plan.subset[res["index"]]).sum())
+        else:
+            failed += int((~res["converged"]).sum())
+        if kind == "sweep":
+            improved += int(res["changed"].sum())
+        if phase > 0:
+            solves += int(res["n_warm"].sum() - prev["n_warm"][res["index"]].sum())
+        else:
+            solves += int((res["start_status"] != solve.NOT_TRIED).sum())
+        bar.update(len(res["index"]), failed=failed,
+                   **({"improved": improved} if kind == "sweep" else {}))
+    bar.close()
+    # counts over the whole phase (also the shards done in an earlier session)
+    st = _load_phase(pdir, shards, ("converged", "changed", "n_warm"))
+    summary = {"phase": phase, "kind": kind, "failed": int((~st["converged"]).sum()),
+               "improved": int(st["changed"].sum()) if kind == "sweep" else None,
+               "solves_this_session": solves, "session_s": time.time() - t0}
+    if phase > 0:
+        summary["warm_solves_total"] = int(st["n_warm"].sum())
+    if kind == "sweep":
+        summary["sweep"] = phase - (1 if plan.partial else 0)
+    return summary
+
+
+def _plain(opts: dict) -> dict:
+    return {k: v for k, v in opts.items() if isinstance(v, (str, int, float, bool))}
+
+
+def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, workers, library,
+              cold_converged, cold_samples, fill_summary):
+    conv = state["converged"].astype(bool)
+    Z = state["z"]
+    labels = np.full(len(P), -1, dtype=np.int64)
+    if conv.any():
+        labels[conv] = system.labels(Z[conv])
+    direction, cusp = solve.direction_and_cusp(system, Z)
+    direction[~conv] = 0
+    cusp[~conv] = False
+    status = solve.best_status(state)
+    tf = np.where(conv, Z[:, -1], np.nan)
+    entries = []
+    for s, rows in enumerate(shards):
+        cols = {
+            "index": rows.astype(np.int64), "p": P[rows], "z": Z[rows], "cost": state["cost"][rows],
+            "tf": tf[rows], "goal": state["goal"][rows], "label": labels[rows],
+            "direction": direction[rows], "cusp": cusp[rows], "status": status[rows],
+            "converged": conv[rows], "start": state["start"][rows],
+            "source_phase": state["source_sweep"][rows],
+            "source_neighbour": state["source_neighbour"][rows],
+            "n_warm": state["n_warm"][rows], "warm_failed": state["warm_failed"][rows],
+            "warm_iterations": state["warm_iterations"][rows],
+            "start_status": state["start_status"][rows],
+            "start_iterations": state["start_iterations"][rows],
+            "start_cost": state["start_cost"][rows],
+        }
+        timing = {"index": rows.astype(np.int64), "start_time": state["start_time"][rows],
+                  "warm_time": state["warm_time"][rows]}
+        fname, tname = f"shard-{s:05d}.parquet", f"timing-{s:05d}.parquet"
+        sha = write_arrays(os.path.join(out, fname), cols)
+        tsha = write_arrays(os.path.join(out, tname), timing)
+        entries.append({"file": fname, "rows": int(len(rows)), "first_index": int(rows[0]),
+                        "sha256": sha, "timing_file": tname, "timing_sha256": tsha})
+    by_status: dict[str, int] = {}
+    for st in status:
+        by_status[str(st)] = by_status.get(str(st), 0) + 1
+    n_classes = max(system.n_experts, int(labels.max()) + 1 if conv.any() else 0)
+    manifest = {
+        "format": ds_mod.FORMAT, "format_version": ds_mod.FORMAT_VERSION,
+        **config,
+        "settings": system.settings(),
+        "versions": _versions(),
+        "counts": {
+            "samples": int(len(P)), "converged": int(conv.sum()),
+            "failed": int((~conv).sum()), "cold_samples": cold_samples,
+            "cold_converged": int(cold_converged),
+            "by_status": by_status,
+            "by_label": [int(c) for c in np.bincount(labels[conv], minlength=n_classes)],
+            "starts_per_sample": len(system.ocp.starts),
+            "cold_solves": int((state["start_status"] != solve.NOT_TRIED).sum()),
+            "warm_solves": int(state["n_warm"].sum()),
+        },
+        "phases": ["cold"] + (["fill"] if fill_summary is not None else [])
+        + ["sweep"] * len(sweeps),
+        "fill": fill_summary,
+        "sweeps": sweeps,
+        "shards": entries,
+        "solver_options": {"cold": _plain(COLD_OPTIONS), "warm": _plain(WARM_OPTIONS)},
+        "wall_time_s": round(clock.total(), 3),
+        "backend": backend, "workers": int(workers), "codegen_library": library is not None,
+        "host": platform.node(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    atomic_write_json(os.path.join(out, ds_mod.MANIFEST), manifest)
+    return manifest

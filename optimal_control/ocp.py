@@ -1,0 +1,257 @@
+"""OCP transcription for any System: multiple shooting, RK4 substeps, free final time, IPOPT.
+
+The decision vector is exactly the paper's trajectory vector: all knot states (knot by knot), the
+N - 1 controls, then tf. The NLP is built ONCE (per worker) with the initial state and the goal
+target as NLP parameters; one IPOPT solver is made for cold starts and one for warm starts
+(primal + bound and constraint multipliers, ``warm_start_init_point``, small ``mu_init`` and bound
+pushes). Neither solver object is picklable: build a ``Transcription`` inside each worker.
+
+    min  time_weight * tf + sum_k dt * u_k' R u_k,      dt = tf / (N - 1)
+    s.t. x_0 = x0,  x_{k+1} = RK4^substeps(x_k, u_k, dt),  x_N[i] = target[i] (target[i] not None)
+         u_lower <= u_k <= u_upper,  x_lower <= x_k <= x_upper,  tf in tf_bounds
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from optimal_control.system import System
+
+#: IPOPT return statuses that count as converged.
+CONVERGED = frozenset({"Solve_Succeeded"})
+
+COLD_OPTIONS = {
+    "ipopt.print_level": 0,
+    "print_time": False,
+    "record_time": False,
+    "ipopt.sb": "yes",
+    "ipopt.linear_solver": "mumps",
+    "ipopt.max_iter": 1000,
+    "ipopt.tol": 1e-8,
+}
+
+WARM_OPTIONS = {
+    **COLD_OPTIONS,
+    "ipopt.warm_start_init_point": "yes",
+    "ipopt.mu_init": 1e-4,
+    "ipopt.warm_start_bound_push": 1e-6,
+    "ipopt.warm_start_bound_frac": 1e-6,
+    "ipopt.warm_start_slack_bound_push": 1e-6,
+    "ipopt.warm_start_slack_bound_frac": 1e-6,
+    "ipopt.warm_start_mult_bound_push": 1e-6,
+    "ipopt.max_iter": 300,
+}
+
+
+@dataclass
+class SolveResult:
+    """One IPOPT solve. ``z`` is the trajectory vector (paper layout)."""
+
+    status: str
+    converged: bool
+    cost: float
+    iterations: int
+    time: float
+    z: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+
+
+class Transcription:
+    """The NLP of ``system``'s OCP, built once, solved for any (x0, goal, initial guess).
+
+    Args:
+        system: the System.
+        jit: compile the NLP functions with CasADi's JIT (gcc). Falls back to the interpreted
+            (SX virtual machine) functions when compiling fails; ``self.jit`` tells which.
+        options: extra IPOPT/nlpsol options for both solvers.
+    """
+
+    def __init__(self, system: System, *, jit: bool = False, library: str | None = None,
+                 options: dict | None = None):
+        import casadi as ca
+
+        self.system = system
+        o = system.ocp
+        nx, nu, N = system.nx, system.nu, o.n_knots
+        self.nx, self.nu, self.N = nx, nu, N
+        self.nw = system.trajectory_dim
+        f = system.dynamics_function()
+
+        w = ca.SX.sym("w", self.nw)
+        p = ca.SX.sym("p", 2 * nx)  # x0, target (free entries are ignored through the bounds)
+        X = ca.reshape(w[: N * nx], nx, N)
+        U = ca.reshape(w[N * nx : N * nx + (N - 1) * nu], nu, N - 1)
+        tf = w[-1]
+        dt = tf / (N - 1)
+        h = dt / o.substeps
+        R = ca.diag(ca.DM(o.control_weights))
+
+        g = [X[:, 0] - p[:nx]]
+        J = o.time_weight * tf
+        for k in range(N - 1):
+            x, u = X[:, k], U[:, k]
+            for _ in range(o.substeps):
+                k1 = f(x, u)
+                k2 = f(x + h / 2 * k1, u)
+                k3 = f(x + h / 2 * k2, u)
+                k4 = f(x + h * k3, u)
+                x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            g.append(x - X[:, k + 1])
+            J = J + dt * ca.mtimes([u.T, R, u])
+        g.append(X[:, N - 1] - p[nx:])
+        self.ng = (N + 1) * nx
+        nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
+
+        lbx = np.concatenate([np.tile(o.x_lower, N), np.tile(o.u_lower, N - 1), [o.tf_bounds[0]]])
+        ubx = np.concatenate([np.tile(o.x_upper, N), np.tile(o.u_upper, N - 1), [o.tf_bounds[1]]])
+        self.lbx, self.ubx = lbx.astype(float), ubx.astype(float)
+        # per goal: parameter target (0 where free) and terminal constraint bounds
+        self.goal_targets, self.goal_lbg, self.goal_ubg = [], [], []
+        for goal in o.goals:
+            t = np.array([0.0 if v is None else float(v) for v in goal.target])
+            free = np.array([v is None for v in goal.target])
+            lb = np.zeros(self.ng)
+            ub = np.zeros(self.ng)
+            lb[-nx:] = np.where(free, -np.inf, 0.0)
+            ub[-nx:] = np.where(free, np.inf, 0.0)
+            self.goal_targets.append(t)
+            self.goal_lbg.append(lb)
+            self.goal_ubg.append(ub)
+
+        extra = dict(options or {})
+        self.jit = False
+        self.library = None
+        self.nlp = nlp
+        if library is not None:
+            try:
+                self._cold = ca.nlpsol("cold", "ipopt", library, {**COLD_OPTIONS, **extra})
+                self._warm = ca.nlpsol("warm", "ipopt", library, {**WARM_OPTIONS, **extra})
+                self.library = library
+                self.jit = True
+            except Exception:
+                self.jit = False
+        elif jit:
+            try:
+                jit_opts = _jit_options()
+                self._cold = ca.nlpsol("cold", "ipopt", nlp, {**COLD_OPTIONS, **jit_opts, **extra})
+                self._warm = ca.nlpsol("warm", "ipopt", nlp, {**WARM_OPTIONS, **jit_opts, **extra})
+                self.jit = True
+            except Exception:  # no compiler, or it failed: the interpreted functions still work
+                self.jit = False
+        if not self.jit:
+            self._cold = ca.nlpsol("cold", "ipopt", nlp, {**COLD_OPTIONS, **extra})
+            self._warm = ca.nlpsol("warm", "ipopt", nlp, {**WARM_OPTIONS, **extra})
+
+    # -----------------------------------------------------------------------------------------
+    def guess(self, x0, goal: int, guess: str) -> np.ndarray:
+        """The system's cold initial guess as a trajectory vector."""
+        s = self.system
+        X, U, tf = s.ocp.initial_guess(np.asarray(x0, float), s.ocp.goals[goal], guess, self.N)
+        w0 = s.pack(X, U, tf)
+        return np.clip(w0, self.lbx, self.ubx)
+
+    def solve(self, x0, goal: int, w0, lam_x0=None, lam_g0=None) -> SolveResult:
+        """Solve from primal ``w0``; with multipliers, the warm-start solver is used."""
+        warm = lam_x0 is not None and lam_g0 is not None
+        solver = self._warm if warm else self._cold
+        args = dict(
+            x0=np.asarray(w0, float), p=np.concatenate([np.asarray(x0, float),
+                                                        self.goal_targets[goal]]),
+            lbx=self.lbx, ubx=self.ubx, lbg=self.goal_lbg[goal], ubg=self.goal_ubg[goal],
+        )
+        if warm:
+            args["lam_x0"] = np.asarray(lam_x0, float)
+            args["lam_g0"] = np.asarray(lam_g0, float)
+        t0 = time.perf_counter()
+        try:
+            sol = solver(**args)
+            stats = solver.stats()
+            status = str(stats.get("return_status", "unknown"))
+        except RuntimeError as exc:  # an evaluation error inside IPOPT
+            status = "exception: " + " ".join(str(exc).split())[:80]
+            return SolveResult(status, False, float("inf"), 0, time.perf_counter() - t0,
+                               np.full(self.nw, np.nan), np.zeros(self.nw), np.zeros(self.ng))
+        elapsed = time.perf_counter() - t0
+        z = np.asarray(sol["x"]).ravel()
+        cost = float(sol["f"])
+        ok = status in CONVERGED and bool(np.all(np.isfinite(z))) and np.isfinite(cost)
+        return SolveResult(
+            status=status, converged=ok, cost=cost if ok else float("inf"),
+            iterations=int(stats.get("iter_count", 0)), time=elapsed, z=z,
+            lam_x=np.asarray(sol["lam_x"]).ravel(), lam_g=np.asarray(sol["lam_g"]).ravel(),
+        )
+
+    def solve_cold(self, x0, goal: int, guess: str) -> SolveResult:
+        return self.solve(x0, goal, self.guess(x0, goal, guess))
+
+
+def cache_dir() -> str:
+    return os.environ.get("TRAJMOE_CACHE") or os.path.join(
+        os.path.expanduser("~"), ".cache", "trajmoe", "codegen")
+
+
+def compile_library(system: System, directory: str | None = None, flags=("-O1",)) -> str | None:
+    """Generate C code for the NLP functions of ``system`` and compile it with gcc (once per
+    machine: the shared library is cached under ``directory`` by the hash of its source).
+
+    Returns the library path, or None when no working compiler is available (callers then
+    fall back to CasADi's interpreted functions, which are ~1.5-2x slower).
+    """
+    import hashlib
+    import shutil
+    import subprocess
+
+    import casadi as ca
+
+    if shutil.which("gcc") is None:
+        return None
+    directory = directory or cache_dir()
+    os.makedirs(directory, exist_ok=True)
+    tr = Transcription(system)
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        src = os.path.join(tmp, "nlp.c")
+        cwd = os.getcwd()
+        try:
+            os.chdir(tmp)
+            tr._cold.generate_dependencies("nlp.c")
+        finally:
+            os.chdir(cwd)
+        code = open(src, "rb").read()
+        key = hashlib.sha256(code + " ".join(flags).encode() + ca.__version__.encode())
+        lib = os.path.join(directory, f"{system.name}-{key.hexdigest()[:16]}.so")
+        if os.path.exists(lib):
+            return lib
+        out = os.path.join(tmp, "nlp.so")
+        try:
+            subprocess.run(["gcc", "-fPIC", "-shared", *flags, src, "-o", out, "-lm"],
+                           check=True, capture_output=True, timeout=600)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        os.replace(out, lib)
+    return lib
+
+
+def _jit_options() -> dict:
+    tmp = os.environ.get("TRAJMOE_JIT_DIR") or tempfile.gettempdir()
+    return {
+        "jit": True,
+        "compiler": "shell",
+        "jit_temp_suffix": True,
+        "jit_cleanup": True,
+        "jit_options": {"compiler": "gcc", "flags": ["-O1"], "verbose": False,
+                        "directory": tmp},
+    }
+
+
+def cost_of(system: System, z) -> float:
+    """The OCP cost of a trajectory vector (for checks)."""
+    o = system.ocp
+    _, U, tf = system.unpack(np.asarray(z))
+    dt = tf / (o.n_knots - 1)
+    return float(o.time_weight * tf + dt * np.sum(U**2 * np.asarray(o.control_weights)))

@@ -1,0 +1,336 @@
+"""Globally optimal OCP solutions over a parameter set: cold starts, then Jacobi neighbour sweeps.
+
+Phase 0 (cold): every sample is solved from every (goal, guess) start of ``system.ocp.starts``;
+the cheapest converged solve wins. Phase s >= 1 (sweep s): every sample i is re-solved warm
+(primal + multipliers) from the phase s-1 solution of each of its k nearest neighbours (in the
+parameter space scaled by the sampling box) whose solution changed in phase s-1 (in sweep 1: all
+of them), with the neighbour's goal; the cheapest converged result replaces sample i's when it is
+cheaper by more than ``IMPROVE_RTOL``. Each phase reads only the previous phase, so the result does
+not depend on the number of workers or on the order in which tasks complete. Sweeps stop when one
+improves nothing (a fixed point: no neighbour's solution is cheaper) or after ``max_sweeps``.
+
+Work is split into shards of consecutive sample indices; a task is (phase, shard) and is
+self-contained (it carries the parameters and the neighbour solutions it needs), so the same task
+runs in a local process or on a Ray worker.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import time
+
+import numpy as np
+
+from optimal_control.system import System
+
+#: a warm re-solve replaces the current solution only when cheaper by this relative margin
+IMPROVE_RTOL = 1e-6
+
+NOT_TRIED = "not_tried"
+
+# per-process cache of built transcriptions: solver objects cannot be pickled, so every worker
+# builds its own, once.
+_WORKER_CACHE: dict = {}
+
+
+def improves(new_cost: float, cur_cost: float) -> bool:
+    if not np.isfinite(new_cost):
+        return False
+    if not np.isfinite(cur_cost):
+        return True
+    return new_cost < cur_cost - IMPROVE_RTOL * max(1.0, abs(cur_cost))
+
+
+def worker_transcription(spec: str, library: str | None):
+    """The Transcription of system ``spec`` in this process (built on first use)."""
+    key = (spec, library)
+    if key not in _WORKER_CACHE:
+        from optimal_control.ocp import Transcription
+        from optimal_control.registry import get_system
+
+        system = get_system(spec)
+        lib = library if library and os.path.exists(library) else None
+        _WORKER_CACHE[key] = Transcription(system, library=lib)
+    return _WORKER_CACHE[key]
+
+
+def _empty_state(n: int, tr, n_starts: int) -> dict:
+    return {
+        "z": np.full((n, tr.nw), np.nan),
+        "lam_x": np.zeros((n, tr.nw), dtype=np.float32),
+        "lam_g": np.zeros((n, tr.ng), dtype=np.float32),
+        "cost": np.full(n, np.inf),
+        "goal": np.full(n, -1, dtype=np.int64),
+        "start": np.full(n, -1, dtype=np.int64),
+        "converged": np.zeros(n, dtype=bool),
+        "source_sweep": np.zeros(n, dtype=np.int64),
+        "source_neighbour": np.full(n, -1, dtype=np.int64),
+        "changed": np.zeros(n, dtype=bool),
+        "n_warm": np.zeros(n, dtype=np.int64),
+        "warm_iterations": np.zeros(n, dtype=np.int64),
+        "warm_failed": np.zeros(n, dtype=np.int64),
+        "warm_time": np.zeros(n),
+        "start_status": np.full((n, n_starts), "", dtype=object),
+        "start_iterations": np.zeros((n, n_starts), dtype=np.int64),
+        "start_cost": np.full((n, n_starts), np.inf),
+        "start_time": np.zeros((n, n_starts)),
+    }
+
+
+def run_task(task: dict) -> dict:
+    """Execute one (phase, shard) task. Pure: the result depends only on the task's contents."""
+    tr = worker_transcription(task["spec"], task.get("library"))
+    kind = task.get("kind", "cold" if task["phase"] == 0 else "sweep")
+    if kind == "cold":
+        return _run_cold(tr, task)
+    if kind == "fill":
+        return _run_fill(tr, task)
+    return _run_sweep(tr, task)
+
+
+def _run_cold(tr, task: dict) -> dict:
+    system: System = tr.system
+    P = np.asarray(task["P"], float)
+    starts = system.ocp.starts
+    st = _empty_state(len(P), tr, len(starts))
+    st["start_status"][:] = NOT_TRIED
+    solve_mask = task.get("solve_mask")
+    for i, x0 in enumerate(P):
+        if solve_mask is not None and not solve_mask[i]:
+            continue
+        _cold_starts(tr, st, i, x0)
+    st["index"] = np.asarray(task["indices"], dtype=np.int64)
+    return st
+
+
+def _cold_starts(tr, st: dict, i: int, x0) -> None:
+    for s, (g, guess) in enumerate(tr.system.ocp.starts):
+        r = tr.solve_cold(x0, g, guess)
+        st["start_status"][i, s] = r.status
+        st["start_iterations"][i, s] = r.iterations
+        st["start_cost"][i, s] = r.cost
+        st["start_time"][i, s] = r.time
+        if r.converged and improves(r.cost, st["cost"][i]):
+            _take(st, i, r, g)
+            st["start"][i] = s
+    st["changed"][i] = st["converged"][i]
+
+
+def _run_fill(tr, task: dict) -> dict:
+    """Samples outside the cold subset: warm solves from the nearest cold-solved samples (all
+    cold starts as a fallback when none converges). Afterwards every converged sample counts as
+    changed, so the first sweep tries all neighbours."""
+    P = np.asarray(task["P"], float)
+    st = {k: np.array(v, copy=True) for k, v in task["state"].items()}
+    cand = task["candidates"]
+    for c in range(len(cand["pos"])):
+        i = int(cand["pos"][c])
+        g = int(cand["goal"][c])
+        r = tr.solve(P[i], g, cand["z"][c], cand["lam_x"][c].astype(float),
+                     cand["lam_g"][c].astype(float))
+        st["n_warm"][i] += 1
+        st["warm_iterations"][i] += r.iterations
+        st["warm_time"][i] += r.time
+        if not r.converged:
+            st["warm_failed"][i] += 1
+        elif improves(r.cost, st["cost"][i]):
+            _take(st, i, r, g)
+            st["start"][i] = -1
+            st["source_sweep"][i] = int(task["phase"])
+            st["source_neighbour"][i] = int(cand["neighbour"][c])
+    for i in np.flatnonzero(np.asarray(task["fill_mask"]) & ~st["converged"]):
+        _cold_starts(tr, st, int(i), P[i])
+    st["changed"][:] = st["converged"]
+    st["index"] = np.asarray(task["indices"], dtype=np.int64)
+    return st
+
+
+def _run_sweep(tr, task: dict) -> dict:
+    """Re-solve each sample of the shard from its candidate neighbours' solutions."""
+    P = np.asarray(task["P"], float)
+    st = {k: np.array(v, copy=True) for k, v in task["state"].items()}
+    st["changed"][:] = False
+    cand = task["candidates"]  # rows: position in shard, neighbour index, goal, z, lam_x, lam_g
+    sweep = int(task["phase"])
+    for c in range(len(cand["pos"])):
+        i = int(cand["pos"][c])
+        g = int(cand["goal"][c])
+        r = tr.solve(P[i], g, cand["z"][c], cand["lam_x"][c].astype(float),
+                     cand["lam_g"][c].astype(float))
+        st["n_warm"][i] += 1
+        st["warm_iterations"][i] += r.iterations
+        st["warm_time"][i] += r.time
+        if not r.converged:
+            st["warm_failed"][i] += 1
+            continue
+        if improves(r.cost, st["cost"][i]):
+            _take(st, i, r, g)
+            st["start"][i] = -1
+            st["source_sweep"][i] = sweep
+            st["source_neighbour"][i] = int(cand["neighbour"][c])
+            st["changed"][i] = True
+    st["index"] = np.asarray(task["indices"], dtype=np.int64)
+    return st
+
+
+def _take(st: dict, i: int, r, goal: int) -> None:
+    st["z"][i] = r.z
+    st["lam_x"][i] = r.lam_x
+    st["lam_g"][i] = r.lam_g
+    st["cost"][i] = r.cost
+    st["goal"][i] = goal
+    st["converged"][i] = True
+
+
+# -- neighbours ------------------------------------------------------------------------------
+def neighbour_graph(system: System, P: np.ndarray, k: int) -> np.ndarray:
+    """(n, min(k, n-1)) indices of each sample's k nearest neighbours (itself excluded), in the
+    parameter space scaled by the sampling box; ties broken by index."""
+    from scipy.spatial import cKDTree
+
+    n = len(P)
+    k = min(k, n - 1)
+    if k <= 0:
+        return np.zeros((n, 0), dtype=np.int64)
+    lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
+    scale = np.where(hi > lo, hi - lo, 1.0)
+    Q = (np.asarray(P, float) - lo) / scale
+    tree = cKDTree(Q)
+    d, idx = tree.query(Q, k=min(k + 2, n))
+    out = np.empty((n, k), dtype=np.int64)
+    for i in range(n):
+        order = sorted((round(float(dd), 12), int(j))
+                       for dd, j in zip(d[i], idx[i], strict=True) if j != i)
+        out[i] = [j for _, j in order[:k]]
+    return out
+
+
+def cold_subset(n: int, fraction: float, seed: int) -> np.ndarray:
+    """Boolean mask of the samples solved from every cold start: all when fraction >= 1, else a
+    seeded subset of round(fraction * n) samples (at least 1)."""
+    if fraction >= 1.0:
+        return np.ones(n, dtype=bool)
+    m = max(1, int(round(fraction * n)))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7, n]))
+    mask = np.zeros(n, dtype=bool)
+    mask[rng.permutation(n)[:m]] = True
+    return mask
+
+
+def fill_candidates(system: System, P: np.ndarray, subset: np.ndarray, state: dict,
+                    rows: np.ndarray, k: int) -> dict:
+    """For samples ``rows`` outside ``subset``: their k nearest subset samples that converged."""
+    from scipy.spatial import cKDTree
+
+    lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
+    scale = np.where(hi > lo, hi - lo, 1.0)
+    src = np.flatnonzero(subset & state["converged"])
+    pos, nb = [], []
+    if len(src):
+        tree = cKDTree((P[src] - lo) / scale)
+        kk = min(k, len(src))
+        for p, i in enumerate(rows):
+            if subset[i]:
+                continue
+            d, j = tree.query((P[i] - lo) / scale, k=kk)
+            d, j = np.atleast_1d(d), np.atleast_1d(j)
+            order = sorted(zip(np.round(d, 12).tolist(), src[j].tolist(), strict=True))
+            for _, jj in order:
+                pos.append(p)
+                nb.append(int(jj))
+    return _gather(state, pos, nb)
+
+
+def _gather(state: dict, pos, nb) -> dict:
+    nb_arr = np.asarray(nb, dtype=np.int64)
+    return {
+        "pos": np.asarray(pos, dtype=np.int64),
+        "neighbour": nb_arr,
+        "goal": state["goal"][nb_arr] if len(nb_arr) else np.zeros(0, dtype=np.int64),
+        "z": state["z"][nb_arr],
+        "lam_x": state["lam_x"][nb_arr],
+        "lam_g": state["lam_g"][nb_arr],
+    }
+
+
+def sweep_candidates(state: dict, nbrs: np.ndarray, rows: np.ndarray) -> dict:
+    """Candidates of sweep for samples ``rows``: neighbours that converged and changed."""
+    pos, nb = [], []
+    for p, i in enumerate(rows):
+        for j in nbrs[i]:
+            if state["changed"][j] and state["converged"][j]:
+                pos.append(p)
+                nb.append(int(j))
+    return _gather(state, pos, nb)
+
+
+def best_status(state: dict) -> np.ndarray:
+    """Per sample: 'Solve_Succeeded' when converged, else the most common start status."""
+    out = np.empty(len(state["cost"]), dtype=object)
+    for i in range(len(out)):
+        if state["converged"][i]:
+            out[i] = "Solve_Succeeded"
+        else:
+            c = collections.Counter(v for v in state["start_status"][i] if v != NOT_TRIED)
+            out[i] = (sorted(c.items(), key=lambda kv: (-kv[1], kv[0]))[0][0] if c
+                      else "no_converged_neighbour")
+    return out
+
+
+def direction_and_cusp(system: System, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward (+1) / backward (-1) by the sign of the integral of v (0 when the system has no
+    state named 'v'), and whether v changes sign along the trajectory (a cusp)."""
+    n = len(Z)
+    if "v" not in system.state_names:
+        return np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
+    X, _, _ = system.unpack(np.nan_to_num(Z))
+    v = X[:, :, system.state_names.index("v")]
+    direction = np.where(v.sum(axis=1) >= 0, 1, -1).astype(np.int64)
+    vs = np.where(np.abs(v) > 1e-3, np.sign(v), 0.0)
+    cusp = np.zeros(n, dtype=bool)
+    for i in range(n):
+        nz = vs[i][vs[i] != 0]
+        cusp[i] = bool(len(nz) > 1 and np.any(nz[1:] != nz[:-1]))
+    return direction, cusp
+
+
+def now() -> float:
+    return time.perf_counter()
+
+
+def audit(ds, indices=None, k: int = 8, transcription=None, progress: bool = False) -> dict:
+    """Global-optimality check of a loaded dataset: for each sample (all, or ``indices``), try
+    every cold start and a warm re-solve (primal only) from the stored solution of each of its k
+    nearest neighbours; count the samples where one of them is cheaper (by IMPROVE_RTOL) than the
+    stored cost. Returns {"checked", "optimal", "fraction", "cheaper": [indices]}."""
+    from optimal_control.ocp import Transcription
+
+    system = ds.system
+    tr = transcription or Transcription(system)
+    nb = neighbour_graph(system, ds.P, k)
+    idx = np.arange(len(ds)) if indices is None else np.asarray(indices)
+    cheaper = []
+    it = idx
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(idx, desc="audit", unit="sample")
+    zx, zg = np.zeros(tr.nw), np.zeros(tr.ng)
+    for i in it:
+        cost = ds.cost[i] if ds.converged[i] else np.inf
+        found = False
+        for g, guess in system.ocp.starts:
+            r = tr.solve_cold(ds.P[i], g, guess)
+            if r.converged and improves(r.cost, cost):
+                found = True
+        for j in nb[i]:
+            if ds.converged[j]:
+                r = tr.solve(ds.P[i], int(ds.goal[j]), ds.Z[j], zx, zg)
+                if r.converged and improves(r.cost, cost):
+                    found = True
+        if found:
+            cheaper.append(int(i))
+    n = len(idx)
+    return {"checked": int(n), "optimal": int(n - len(cheaper)),
+            "fraction": float((n - len(cheaper)) / max(1, n)), "cheaper": cheaper}

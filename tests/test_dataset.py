@@ -1,0 +1,192 @@
+"""Dataset generation and storage: determinism, resume after kill -9, checksums, CLI, Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from optimal_control import load_dataset
+from optimal_control.dataset import DatasetError
+from optimal_control.generate import generate
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+N, SEED, SHARD = 48, 11, 8
+
+
+def _gen(out, **kw):
+    kw.setdefault("progress", False)
+    return generate("pendulum", out, n=N, seed=SEED, shard_size=SHARD, **kw)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    return _gen(tmp_path_factory.mktemp("ref") / "ds", workers=1)
+
+
+def _shard_digests(ds):
+    return [s["sha256"] for s in ds.manifest["shards"]]
+
+
+def test_reference_is_complete(reference):
+    ds = reference
+    assert len(ds) == N and ds.P.shape == (N, 2) and ds.Z.shape == (N, 75)
+    assert ds.converged.all()
+    assert set(np.unique(ds.label)) <= {0, 1, 2}
+    np.testing.assert_array_equal(ds.label, ds.system.labels(ds.Z))
+    np.testing.assert_allclose(ds.tf, ds.Z[:, -1])
+    assert ds.meta["start_status"].shape == (N, 3)
+    assert ds.meta["start_time"].shape == (N, 3)
+    m = ds.manifest
+    assert m["settings_hash"] == ds.system.settings_hash() and m["seed"] == SEED
+    assert m["counts"]["samples"] == N and len(m["shards"]) == N // SHARD
+    assert not os.path.exists(os.path.join(ds.directory, ".work"))
+    # the parameters are the system's own
+    np.testing.assert_array_equal(ds.P, ds.system.parameters("train", N, SEED))
+
+
+def test_same_seed_same_bytes_any_worker_count(reference, tmp_path):
+    ds = _gen(tmp_path / "two", workers=2)
+    assert _shard_digests(ds) == _shard_digests(reference)
+    assert ds.manifest_hash == reference.manifest_hash
+    np.testing.assert_array_equal(ds.Z, reference.Z)
+
+
+def test_rerun_of_a_complete_dataset_is_a_no_op(reference):
+    before = os.path.getmtime(os.path.join(reference.directory, "manifest.json"))
+    ds = _gen(reference.directory)
+    assert ds.manifest_hash == reference.manifest_hash
+    assert os.path.getmtime(os.path.join(reference.directory, "manifest.json")) == before
+
+
+def test_kill_9_three_times_then_resume_equals_uninterrupted(reference, tmp_path):
+    out = tmp_path / "killed"
+    code = (f"from optimal_control.generate import generate\n"
+            f"generate('pendulum', {str(out)!r}, n={N}, seed={SEED}, shard_size={SHARD}, "
+            f"workers=2, progress=False)\n")
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    rng = random.Random(1234)
+    kills = 0
+    for _ in range(3):
+        proc = subprocess.Popen([sys.executable, "-c", code], env=env, start_new_session=True)
+        time.sleep(rng.uniform(1.5, 5.0))
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers, mid-write or not
+            kills += 1
+        proc.wait()
+    assert kills >= 1
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
+    ds = load_dataset(out)
+    assert _shard_digests(ds) == _shard_digests(reference)
+    np.testing.assert_array_equal(ds.Z, reference.Z)
+    np.testing.assert_array_equal(ds.meta["index"], np.arange(N))
+
+
+def test_corrupted_shard_is_named(reference, tmp_path):
+    import shutil
+
+    d = tmp_path / "bad"
+    shutil.copytree(reference.directory, d)
+    shard = d / "shard-00002.parquet"
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="shard-00002.parquet is corrupted"):
+        load_dataset(d)
+    os.unlink(shard)
+    with pytest.raises(DatasetError, match="shard-00002.parquet is missing"):
+        load_dataset(d)
+
+
+def test_settings_mismatch_is_an_error(reference, tmp_path):
+    import shutil
+
+    d = tmp_path / "other"
+    shutil.copytree(reference.directory, d)
+    m = json.loads((d / "manifest.json").read_text())
+    m["settings_hash"] = "0" * 16
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match="OCP settings"):
+        load_dataset(d)
+
+
+def _cli(argv):
+    from eval.cli import main
+
+    return main(argv)
+
+
+def test_cli_info(reference, capsys):
+    assert _cli(["dataset", "info", str(reference.directory), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["samples"] == N and info["converged"] == N
+    assert abs(sum(info["class_shares"]) - 1) < 1e-9
+    assert _cli(["dataset", "info", str(reference.directory)]) == 0
+    assert "tf" in capsys.readouterr().out
+    assert _cli(["dataset", "info", str(reference.directory), "--json", "--audit", "3"]) == 0
+    audit = json.loads(capsys.readouterr().out)["audit"]
+    assert audit["checked"] == 3 and audit["optimal"] == 3
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["generate", "no-such-system", "--out", "{tmp}/x"], "unknown system"),
+    (["generate", "pendulum", "--out", "{tmp}/x", "--n", "0"], "--n"),
+    (["generate", "pendulum", "--out", "{tmp}/x", "--workers", "0"], "--workers"),
+    (["generate", "pendulum", "--out", "{tmp}/x", "--address", "1.2.3.4:1"], "--address"),
+    (["generate", "pendulum", "--out", "{ref}", "--n", "5"], "different dataset"),
+    (["generate", "pendulum", "--out", "{tmp}/junk", "--n", "5"], "not a trajmoe dataset"),
+    (["dataset", "info", "{tmp}/nowhere"], "does not exist"),
+    (["dataset", "info", "{tmp}"], "not a complete trajmoe dataset"),
+])
+def test_cli_errors_exit_2(reference, tmp_path, capsys, argv, needle):
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "file.txt").write_text("x")
+    argv = [a.format(tmp=tmp_path, ref=reference.directory) for a in argv]
+    assert _cli(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_ray_backend_equals_local(reference, tmp_path):
+    pytest.importorskip("ray")
+    ds = _gen(tmp_path / "ray", workers=2, backend="ray")
+    assert _shard_digests(ds) == _shard_digests(reference)
+    assert ds.manifest["backend"] == "ray"
+
+
+def test_cold_subset_then_fill_is_deterministic_and_converges(tmp_path):
+    a = generate("pendulum", tmp_path / "a", split="validation", n=40, seed=2, shard_size=8,
+                 cold_fraction=0.25, workers=1, progress=False)
+    b = generate("pendulum", tmp_path / "b", split="validation", n=40, seed=2, shard_size=8,
+                 cold_fraction=0.25, workers=2, progress=False)
+    assert _shard_digests(a) == _shard_digests(b)
+    assert a.converged.all()
+    assert a.manifest["counts"]["cold_samples"] == 10
+    assert a.manifest["phases"][:2] == ["cold", "fill"]
+    tried = (a.meta["start_status"] != "not_tried").all(axis=1)
+    assert tried.sum() == 10
+    # filled samples came from a warm solve (or their own cold fallback)
+    assert np.all((a.meta["source_neighbour"][~tried] >= 0) | (a.meta["start"][~tried] >= 0))
+    info = a.info()
+    assert info["cold_samples"] == 10 and info["best_from_fill"] > 0
+
+
+def test_two_generators_on_one_directory_is_an_error(tmp_path):
+    import fcntl
+
+    work = tmp_path / "ds" / ".work"
+    work.mkdir(parents=True)
+    (work / "run.json").write_text(json.dumps({
+        "system": "pendulum", "split": "train", "n": 5, "seed": 0,
+        "settings_hash": "x", "generator": {}}))
+    with open(work / "lock", "a+") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(DatasetError, match="another `trajmoe generate` is writing"):
+            generate("pendulum", tmp_path / "ds", n=5, progress=False)

@@ -1,0 +1,97 @@
+"""The experiment layer: train -> evaluate through the CLI on a small real dataset, caches,
+tables and configs."""
+
+import json
+
+import numpy as np
+import pytest
+
+from eval.experiment import ExperimentConfig, huber, load_rollouts, save_rollouts
+from eval.report import write_table
+from optimal_control.errors import TrajmoeError
+from optimal_control.generate import generate
+
+N = 24
+
+
+@pytest.fixture(scope="module")
+def small_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    train = generate("pendulum", str(root / "train"), split="train", n=120, seed=0, workers=1,
+                     progress=False)
+    val = generate("pendulum", str(root / "val"), split="validation", n=N, seed=0, workers=1,
+                   progress=False)
+    return root, train, val
+
+
+def test_train_then_evaluate_through_the_cli(small_data, cli, tmp_path):
+    root, train, val = small_data
+    model = tmp_path / "moe"
+    res = cli("train", "--data", root / "train", "--out", model, "--model", "moe",
+              "--max-epochs", "60", "--seed", "1")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    assert summary["experts"] == 3 and summary["samples"] == int(train.converged.sum())
+    rrd = tmp_path / "eval.rrd"
+    res = cli("evaluate", "--model", model, "--data", root / "val", "--json", "--rrd", rrd)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["n"] == N and out["oracle_success"] == N  # exact solutions track
+    assert 0 <= out["success"] <= N and out["validation_error"] > 0
+    assert (model / "evaluation.json").is_file() and (model / "evaluation.md").is_file()
+    assert rrd.stat().st_size > 0
+    # a second train into the same directory needs --overwrite, with one clear line
+    res = cli("train", "--data", root / "train", "--out", model)
+    assert res.returncode == 2 and "--overwrite" in res.stderr
+
+
+def test_bad_inputs_are_one_line_exit_2(small_data, cli, tmp_path):
+    root, _, _ = small_data
+    for argv, needle in [
+        (("train", "--data", tmp_path / "nothing", "--out", tmp_path / "m"), "nothing"),
+        (("evaluate", "--model", tmp_path / "nomodel", "--data", root / "val"), "nomodel"),
+        (("reproduce", "pendulum", "--n", "5"), "vehicle only"),
+        (("view", tmp_path / "missing.rrd"), "missing.rrd"),
+    ]:
+        res = cli(*argv)
+        assert res.returncode == 2, (argv, res.stderr)
+        assert needle in res.stderr and "Traceback" not in res.stderr
+
+
+def test_rollout_cache_round_trips_and_checks_its_key(small_data, tmp_path):
+    from tracking import Tracker
+
+    _, _, val = small_data
+    tracker = Tracker(val.system)
+    res = tracker.rollout_batch(val.P[:4], val.Z[:4], workers=1)
+    path = tmp_path / "r.npz"
+    save_rollouts(path, res, {"model": "a"})
+    back = load_rollouts(path, {"model": "a"})
+    np.testing.assert_array_equal(back.success, res.success)
+    np.testing.assert_array_equal(back.final_state, res.final_state)
+    assert load_rollouts(path, {"model": "b"}) is None  # another model: recompute
+
+
+def test_configs_load_and_flags_override():
+    cfg = ExperimentConfig.load("pendulum")
+    assert [m.id for m in cfg.models] == [
+        "snn", "moe-custom", "moe-random", "moe-kmeans-3", "moe-kmeans-4", "moe-kmeans-10",
+        "moe-custom-argmax", "moe-custom-softmax-1.0", "moe-custom-softmax-0.1"]
+    assert cfg.models[1].params["classifier_hidden"] == [50]
+    assert ExperimentConfig.load("vehicle", workers=1, train_n=500).train_n == 500
+    with pytest.raises(TrajmoeError, match="no experiment config"):
+        ExperimentConfig.load("nosuch")
+
+
+def test_huber_matches_its_definition():
+    assert huber(np.array([0.5, 3.0]), np.zeros(2)) == pytest.approx((0.125 + 2.5) / 2)
+
+
+def test_table_rows_have_the_documented_fields(tmp_path):
+    row = {"id": "snn", "validation_error": 0.05, "mse": 0.01, "success": 700, "n": 1000,
+           "oracle_success": 1000, "paper_validation_error": 0.046, "paper_success": 717}
+    js, md = write_table([row], tmp_path, "table1", title="T")
+    rows = json.loads(js.read_text())
+    assert {"id", "validation_error", "success", "n", "oracle_success",
+            "paper_validation_error", "paper_success"} <= set(rows[0])
+    assert "| snn | 0.0500 |" in md.read_text()
