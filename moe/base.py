@@ -27,6 +27,7 @@ import torch
 from sklearn.base import BaseEstimator
 
 from moe.errors import ModelFileError, MoEError, NotFittedError
+from moe.fast import Predictor
 from moe.networks import ScaledMLP
 from moe.persistence import package_versions, read_model, write_model
 from moe.scaling import Standardizer
@@ -108,17 +109,46 @@ class NetworkEstimator(BaseEstimator, ABC):
                 f"appropriate arguments before using '{method}'."
             )
 
-    def _check_one(self, p: Any) -> np.ndarray:
-        """Check one query ``p`` of shape ``(n_features,)``; returns it as ``(1, n_features)``."""
-        arr = np.asarray(p, dtype=np.float64)
-        if arr.shape != (self.n_features_in_,):
-            raise MoEError(
-                f"p must be a 1-D array of shape (n_features,) = ({self.n_features_in_},), "
-                f"got shape {arr.shape}"
-            )
-        if not np.isfinite(arr).all():
-            raise MoEError("p contains NaN or infinity")
-        return arr[None, :]
+    # --- one-query prediction (derived state: rebuilt by fit, load and unpickling) -------
+
+    #: Attributes derived from the fitted networks and never saved or pickled.
+    _DERIVED: ClassVar[tuple[str, ...]] = ("_one",)
+
+    @abstractmethod
+    def _fast_predictor(self, checked: bool) -> Predictor:
+        """A one-query closure over the frozen networks (see :func:`moe.fast.build_predictor`)."""
+
+    def _build_fast(self) -> None:
+        """Build the checked one-query closure behind ``predict_one``."""
+        self._one = self._fast_predictor(checked=True)
+
+    def fast_predictor(self) -> Predictor:
+        """The fastest one-query path: a closure ``f(p) -> (n_outputs,)`` without any checks.
+
+        ``f(p)`` equals ``predict_one(p)`` (and ``predict(p[None])[0]`` up to floating-point
+        rounding) but skips the input checks and the lock, like ``mujoco.rollout``'s
+        ``skip_checks``: ``p`` must be a finite float64 NumPy array of shape
+        ``(n_features,)``, else the result is undefined (NumPy may raise, or not). Every call
+        of this method returns a closure with its own preallocated buffers, which must not be
+        called from two threads at once (use one closure per thread). It reflects the model
+        as fitted now; call this method again after a new ``fit``.
+
+        >>> f = model.fast_predictor()  # doctest: +SKIP
+        >>> z = f(np.array([0.1, -0.3]))  # doctest: +SKIP
+        """
+        self._check_fitted("fast_predictor")
+        return self._fast_predictor(checked=False)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(super().__getstate__())
+        for name in self._DERIVED:
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        if hasattr(self, "n_features_in_"):
+            self._build_fast()
 
     @abstractmethod
     def _networks(self) -> dict[str, ScaledMLP]:

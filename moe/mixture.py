@@ -12,6 +12,7 @@ from sklearn.base import RegressorMixin
 from moe.base import NetworkEstimator
 from moe.clustering import cluster_trajectories
 from moe.errors import MoEError
+from moe.fast import Predictor, build_predictor
 from moe.networks import FrozenMLP, Mixture, ScaledMLP
 from moe.scaling import Standardizer
 from moe.training import ProgressFn, Trainer, holdout_mask
@@ -215,6 +216,7 @@ class MoE(RegressorMixin, NetworkEstimator):
             picked = self._frozen_gate(P[held_out]).argmax(axis=1)
             self.classifier_accuracy_ = float(np.mean(picked == self.labels_[held_out]))
         self.n_features_in_, self.n_outputs_ = P.shape[1], Z.shape[1]
+        self._build_fast()
         return self
 
     def _cluster_labels(self, Z: np.ndarray, labels: Any, seed: int) -> np.ndarray:
@@ -308,6 +310,9 @@ class MoE(RegressorMixin, NetworkEstimator):
         self._frozen_gate = FrozenMLP(self.classifier_)
         self._frozen_experts = [FrozenMLP(module) for module in self.regressors_]
 
+    def _fast_predictor(self, checked: bool) -> Predictor:
+        return build_predictor(self._frozen_experts, gate=self._frozen_gate, checked=checked)
+
     def _predict(self, P: np.ndarray) -> np.ndarray:
         expert = self._frozen_gate(P).argmax(axis=1)
         if len(P) == 1:
@@ -328,9 +333,19 @@ class MoE(RegressorMixin, NetworkEstimator):
         return self._predict(check_query("MoE", P, self.n_features_in_))
 
     def predict_one(self, p: Any) -> np.ndarray:
-        """Predict for one query ``p`` of shape ``(n_features,)``; returns ``(n_outputs,)``."""
-        self._check_fitted("predict_one")
-        return self._predict(self._check_one(p))[0]
+        """Predict for one query ``p`` of shape ``(n_features,)``; returns ``(n_outputs,)``.
+
+        Equals ``predict(p[None])[0]`` up to floating-point rounding, at a fraction of its
+        cost (see :mod:`moe.fast`; about 3 us for the pendulum MoE). ``p`` is checked (shape,
+        finite; float64 arrays take the cheapest path). Calls are serialised by a lock; for
+        the last fraction of a microsecond, use :meth:`fast_predictor` (no checks).
+        """
+        try:
+            one = self._one
+        except AttributeError:
+            self._check_fitted("predict_one")
+            raise
+        return one(p)
 
     def predict_expert(self, P: Any) -> np.ndarray:
         """Index of the expert the classifier picks for each query, shape ``(n_queries,)``."""
@@ -362,3 +377,4 @@ class MoE(RegressorMixin, NetworkEstimator):
         self.regressors_ = [networks[f"regressor_{e}"] for e in range(self.n_experts)]
         self.labels_ = arrays["labels"]
         self._freeze()
+        self._build_fast()

@@ -8,6 +8,7 @@ import numpy as np
 from sklearn.base import RegressorMixin
 
 from moe.base import NetworkEstimator
+from moe.fast import Predictor, build_predictor
 from moe.networks import FrozenMLP, ScaledMLP
 from moe.training import ProgressFn, holdout_mask
 from moe.validation import WIDTHS, check_query, check_training_pair
@@ -91,8 +92,16 @@ class SNN(RegressorMixin, NetworkEstimator):
             P, Z, held_out, tuple(self.hidden), net_seed, "snn"
         )
         self.n_features_in_, self.n_outputs_ = P.shape[1], Z.shape[1]
-        self._frozen = FrozenMLP(self.network_)
+        self._freeze()
+        self._build_fast()
         return self
+
+    def _freeze(self) -> None:
+        """Refresh the NumPy copy used for prediction."""
+        self._frozen = FrozenMLP(self.network_)
+
+    def _fast_predictor(self, checked: bool) -> Predictor:
+        return build_predictor([self._frozen], checked=checked)
 
     def predict(self, P: Any) -> np.ndarray:
         """Predict solutions for ``P`` of shape ``(n_queries, n_features)``.
@@ -104,13 +113,23 @@ class SNN(RegressorMixin, NetworkEstimator):
         return self._frozen(check_query("SNN", P, self.n_features_in_))
 
     def predict_one(self, p: Any) -> np.ndarray:
-        """Predict for one query ``p`` of shape ``(n_features,)``; returns ``(n_outputs,)``."""
-        self._check_fitted("predict_one")
-        return self._frozen(self._check_one(p))[0]
+        """Predict for one query ``p`` of shape ``(n_features,)``; returns ``(n_outputs,)``.
+
+        Equals ``predict(p[None])[0]`` up to floating-point rounding, at a fraction of its
+        cost (see :mod:`moe.fast`). ``p`` is checked (shape, finite); calls are serialised by a
+        lock; :meth:`fast_predictor` skips both.
+        """
+        try:
+            one = self._one
+        except AttributeError:
+            self._check_fitted("predict_one")
+            raise
+        return one(p)
 
     def _networks(self) -> dict[str, ScaledMLP]:
         return {"network": self.network_}
 
     def _restore(self, networks: dict[str, ScaledMLP], arrays: dict[str, np.ndarray]) -> None:
         self.network_ = networks["network"]
-        self._frozen = FrozenMLP(self.network_)
+        self._freeze()
+        self._build_fast()

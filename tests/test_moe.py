@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import json
+import pickle
+import threading
 
 import numpy as np
 import pytest
@@ -12,6 +15,7 @@ from sklearn.base import clone
 import moe
 from moe import SNN, ModelFileError, MoE, MoEError, NotFittedError
 from moe import clustering as clustering_module
+from moe import fast as fast_module
 from moe.scaling import Standardizer
 from moe.training import EpochReport
 
@@ -56,6 +60,11 @@ def fit_path(clustering: str, retrain: str, data, seed: int = 3) -> MoE:
     P, Z, labels = data
     model = MoE(2, clustering=clustering, retrain=retrain, random_state=seed, **FAST)
     return model.fit(P, Z, labels if clustering == "custom" else None)
+
+
+def assert_agrees(single: np.ndarray, batch: np.ndarray) -> None:
+    """The fast path equals the batch path up to floating-point rounding."""
+    np.testing.assert_allclose(single, batch, rtol=1e-10, atol=1e-12)
 
 
 # --- learning ----------------------------------------------------------------------------
@@ -119,13 +128,13 @@ def test_snn_is_deterministic_and_predict_one_matches_predict(data, snn):
     P, Z, _ = data
     again = SNN((40,), max_epochs=150, patience=30, random_state=0).fit(P, Z)
     np.testing.assert_array_equal(snn.predict(P), again.predict(P))
-    np.testing.assert_array_equal(snn.predict_one(P[3]), snn.predict(P[3:4])[0])
+    assert_agrees(snn.predict_one(P[3]), snn.predict(P[3:4])[0])  # the fast path: rounding
 
 
 def test_moe_predict_one_and_batches_agree(data, mixture):
     P, _, _ = data
     batch = mixture.predict(P)
-    np.testing.assert_array_equal(mixture.predict_one(P[5]), mixture.predict(P[5:6])[0])
+    assert_agrees(mixture.predict_one(P[5]), mixture.predict(P[5:6])[0])  # fast path: rounding
     np.testing.assert_allclose(mixture.predict(P[5:6])[0], batch[5], rtol=1e-12, atol=1e-12)
 
 
@@ -177,6 +186,164 @@ def test_nearly_constant_dimensions_are_left_unscaled():
     X = np.column_stack([np.linspace(0, 1, 11), np.full(11, 5.0) + 1e-5 * np.arange(11)])
     scaler = Standardizer.fit(X)
     assert scaler.scale[1] == 1.0 and scaler.scale[0] == pytest.approx(X[:, 0].std())
+
+
+# --- one-query fast path -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("clustering", "retrain"), ALL_PATHS)
+def test_fast_path_agrees_with_predict_for_every_clustering(data, clustering, retrain):
+    P, _, _ = data
+    model = fit_path(clustering, retrain, data)
+    batch, fast = model.predict(P), model.fast_predictor()
+    one = np.array([model.predict_one(p) for p in P])
+    assert_agrees(one, batch)
+    np.testing.assert_array_equal(np.array([fast(p) for p in P]), one)  # same arithmetic
+    assert one.dtype == np.float64 and one.shape == batch.shape
+
+
+@pytest.mark.parametrize(
+    "model",
+    [
+        SNN((40,), random_state=1, **FAST),
+        SNN((12, 9, 7), random_state=1, **FAST),  # deep
+        SNN((), random_state=1, **FAST),  # no hidden layer
+        SNN((300, 40), random_state=1, **FAST),  # wide: not doubled
+        MoE(2, classifier_hidden=(6, 5), regressor_hidden=(7, 4), random_state=1, **FAST),
+        MoE(2, classifier_hidden=(), regressor_hidden=(), random_state=1, **FAST),
+        MoE(3, classifier_hidden=(600,), regressor_hidden=(300,), random_state=1, **FAST),
+        MoE(1, random_state=1, **FAST),
+    ],
+    ids=[
+        "snn",
+        "snn-deep",
+        "snn-linear",
+        "snn-wide",
+        "moe-deep",
+        "moe-linear",
+        "moe-wide",
+        "moe-1",
+    ],
+)
+def test_fast_path_agrees_with_predict_for_any_architecture(data, model):
+    P, Z, labels = data
+    P2 = np.column_stack([P, P**2, np.sin(3 * P)])  # 3 features
+    if isinstance(model, MoE):
+        ranks = np.argsort(np.argsort(P[:, 0]))
+        model.fit(P2, Z, ranks * model.n_experts // len(P))  # k groups along p
+    else:
+        model.fit(P2, Z)
+    batch, fast = model.predict(P2), model.fast_predictor()
+    assert_agrees(np.array([model.predict_one(p) for p in P2]), batch)
+    assert_agrees(np.array([fast(p) for p in P2]), batch)
+
+
+@pytest.mark.parametrize("double", [True, False])
+def test_both_activation_layouts_agree_with_predict(data, mixture, snn, double):
+    P, _, _ = data
+    for networks, gate, model in (
+        (mixture._frozen_experts, mixture._frozen_gate, mixture),
+        ([snn._frozen], None, snn),
+    ):
+        f = fast_module.build_predictor(networks, gate=gate, checked=False, double=double)
+        assert_agrees(np.array([f(p) for p in P]), model.predict(P))
+
+
+def test_predict_one_validates_its_input(mixture, snn):
+    for model in (mixture, snn):
+        reference = model.predict_one(np.array([0.25]))
+        for p in (
+            [0.25],
+            (0.25,),
+            np.array([0.25], dtype=np.float32),
+            np.array([[0.25, 9.0]])[0, ::2],
+        ):
+            assert_agrees(model.predict_one(p), reference)
+        assert_agrees(model.predict_one(np.array([1])), model.predict(np.ones((1, 1)))[0])
+        for bad in (np.zeros((1, 1)), np.zeros(2), np.float64(0.3), 0.3, []):
+            with pytest.raises(MoEError, match=r"p must be a 1-D array of shape \(n_features,\)"):
+                model.predict_one(bad)
+        for bad in (np.nan, np.inf, -np.inf):
+            with pytest.raises(MoEError, match="p contains NaN or infinity"):
+                model.predict_one(np.array([bad]))
+            with pytest.raises(MoEError, match="p contains NaN or infinity"):
+                model.predict_one([bad])
+        with pytest.raises(MoEError, match="p must be a numeric array"):
+            model.predict_one(["a"])
+        huge = np.array([1e308])  # finite: passes the check (its sum test then the full one)
+        with np.errstate(over="ignore", invalid="ignore"):
+            assert model.predict_one(huge).shape == (model.n_outputs_,)
+
+
+def test_predict_one_checks_nan_and_inf_in_every_position(data):
+    P, Z, labels = data
+    P3 = np.column_stack([P, -P, P**2])
+    model = MoE(2, random_state=0, **FAST).fit(P3, Z, labels)
+    for i in range(3):
+        for bad in (np.nan, np.inf, -np.inf):
+            p = P3[0].copy()
+            p[i] = bad
+            with pytest.raises(MoEError, match="p contains NaN or infinity"):
+                model.predict_one(p)
+    p = np.array([1e308, 1e308, 0.0])  # the sum overflows, the values are finite
+    with np.errstate(over="ignore", invalid="ignore"):
+        np.testing.assert_array_equal(model.predict_one(p), model.fast_predictor()(p))
+
+
+def test_fast_predictor_before_fit_and_returned_arrays_are_fresh(data, mixture):
+    for model in (MoE(), SNN()):
+        for method in ("predict_one", "fast_predictor"):
+            with pytest.raises(NotFittedError, match=f"before using '{method}'"):
+                getattr(model, method)(*([np.zeros(1)] if method == "predict_one" else []))
+    P, _, _ = data
+    f, g = mixture.fast_predictor(), mixture.fast_predictor()
+    first = f(P[0])
+    kept = first.copy()
+    first[:] = 123.0  # the caller owns the returned array
+    np.testing.assert_array_equal(f(P[0]), kept)
+    np.testing.assert_array_equal(mixture.predict_one(P[0]), kept)
+    for p, q in zip(P[:20], P[-20:], strict=True):  # closures have their own buffers
+        a, b = f(p), g(q)
+        np.testing.assert_array_equal(a, mixture.predict_one(p))
+        np.testing.assert_array_equal(b, mixture.predict_one(q))
+
+
+def test_predict_one_is_thread_safe(data, mixture):
+    P, _, _ = data
+    expected = np.array([mixture.predict_one(p) for p in P])
+    errors = []
+
+    def work(offset: int) -> None:
+        for r in range(3):
+            for i in range(len(P)):
+                j = (i * 7 + offset + r) % len(P)
+                if not np.array_equal(mixture.predict_one(P[j]), expected[j]):
+                    errors.append(j)
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+
+
+@pytest.mark.parametrize("which", ["snn", "mixture"])
+def test_fast_path_is_rebuilt_on_load_pickle_and_copy(which, request, data, tmp_path):
+    model = request.getfixturevalue(which)
+    P, _, _ = data
+    one = np.array([model.predict_one(p) for p in P[:50]])
+    model.save(tmp_path / "m")
+    assert "_one" not in model.__getstate__()
+    for other in (
+        type(model).load(tmp_path / "m"),
+        pickle.loads(pickle.dumps(model)),
+        copy.deepcopy(model),
+    ):
+        assert other._one is not model._one
+        np.testing.assert_array_equal(np.array([other.predict_one(p) for p in P[:50]]), one)
+        np.testing.assert_array_equal(np.array([other.fast_predictor()(p) for p in P[:50]]), one)
+        np.testing.assert_array_equal(other.predict(P), model.predict(P))
 
 
 # --- persistence ---------------------------------------------------------------------------
