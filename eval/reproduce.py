@@ -89,10 +89,12 @@ def _pendulum_figures(*, system, train, val, models, results, out: Path) -> dict
     return files
 
 
-def reproduce_pendulum(out: Path, *, workers: int | None = None,
-                       quiet: bool = False) -> ExperimentResult:
-    """Paper Table I: nine models, 1000 validation rollouts each -> table1.md / table1.json."""
-    cfg = ExperimentConfig.load("pendulum", workers=workers)
+def reproduce_pendulum(out: Path, *, workers: int | None = None, quiet: bool = False,
+                       config: str = "pendulum") -> ExperimentResult:
+    """Paper Table I: nine models, 1000 validation rollouts each -> table1.md / table1.json.
+
+    ``config``: the experiment config (name in eval/configs or a TOML path)."""
+    cfg = ExperimentConfig.load(config, workers=workers)
     result = run_experiment(cfg, out, quiet=quiet, make_figures=_pendulum_figures)
     from optimal_control.dataset import load_dataset
 
@@ -100,9 +102,9 @@ def reproduce_pendulum(out: Path, *, workers: int | None = None,
     system = train.system
     goals = [g.name for g in system.ocp.goals]
     sections = []
-    for mid in ("moe-kmeans-3", "moe-kmeans-4", "moe-kmeans-10"):
-        from moe import load_model
+    from moe import load_model
 
+    for mid in [r["id"] for r in result.rows if r["id"].startswith("moe-kmeans")]:
         model = load_model(out / "models" / mid)
         sections += ["", f"### {mid}: clusters against the final angle", "",
                      contingency(model.labels_, train.labels[train.converged], goals)]

@@ -95,3 +95,63 @@ def test_table_rows_have_the_documented_fields(tmp_path):
     assert {"id", "validation_error", "success", "n", "oracle_success",
             "paper_validation_error", "paper_success"} <= set(rows[0])
     assert "| snn | 0.0500 |" in md.read_text()
+
+
+SMOKE = """
+system = "pendulum"
+seed = 0
+workers = 2
+[data]
+train_n = 90
+validation_n = 12
+[tracking]
+control_rate = 50.0
+settle_time = 1.0
+[rerun]
+successes_logged = 2
+failures_logged = 3
+[[models]]
+id = "snn"
+model = "snn"
+hidden = [40]
+max_epochs = 30
+paper = { validation_error = 0.046, success = 717 }
+[[models]]
+id = "moe-kmeans-4"
+model = "moe"
+clustering = "kmeans"
+k = 4
+max_epochs = 30
+paper = { validation_error = 0.029, success = 1000 }
+"""
+
+
+def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
+    """The main job end to end on a tiny config; the second run reuses every stage."""
+    import time
+
+    import rerun as rr
+
+    from eval.reproduce import reproduce_pendulum
+
+    cfg = tmp_path / "smoke.toml"
+    cfg.write_text(SMOKE)
+    out = tmp_path / "run"
+    first = reproduce_pendulum(out, config=str(cfg), quiet=True)
+    rows = json.loads((out / "table1.json").read_text())
+    assert [r["id"] for r in rows] == ["snn", "moe-kmeans-4"]
+    assert all(r["n"] == 12 and r["oracle_success"] == 12 for r in rows)
+    for name in ("table1.md", "fig1_theta_f.png", "fig1c_clusters.png", "final_state_error.png",
+                 "success.png"):
+        assert (out / name).stat().st_size > 0, name
+    md = (out / "table1.md").read_text()
+    assert "moe-kmeans-4: clusters against the final angle" in md
+    # the .rrd holds one subtree per logged rollout, named by model, index and reason
+    reader = rr.chunk.RrdReader(first.files["rrd"])
+    entities = {c.entity_path for c in reader.store().stream()}
+    for mid in ("snn", "moe-kmeans-4"):
+        assert any(e.startswith(f"/rollouts/{mid}/") for e in entities), mid
+    t0 = time.perf_counter()
+    again = reproduce_pendulum(out, config=str(cfg), quiet=True)
+    assert again.rows == first.rows
+    assert time.perf_counter() - t0 < first.seconds
