@@ -114,9 +114,10 @@ def build_model(spec: ModelSpec, system: System, seed: int):
 
 
 def fit_or_load(spec: ModelSpec, system: System, train, model_dir: Path, seed: int,
-                progress=None, overwrite: bool = False):
+                progress=None, overwrite: bool = False, cached_only: bool = False):
     """The model of ``spec`` trained on ``train``: loaded from ``model_dir`` when a model trained
-    on the same dataset with the same settings is there, else fitted and saved."""
+    on the same dataset with the same settings is there, else fitted and saved (or, with
+    ``cached_only``, LookupError)."""
     from moe import MoE, ModelFileError, SNN
 
     cls = SNN if spec.model == "snn" else MoE
@@ -129,6 +130,8 @@ def fit_or_load(spec: ModelSpec, system: System, train, model_dir: Path, seed: i
                 return model, 0.0
         except ModelFileError:
             pass  # stale or broken: retrain below
+    if cached_only:
+        raise LookupError(spec.id)
     model = build_model(spec, system, seed)
     mask = train.converged
     labels = train.labels[mask] if spec.params.get("clustering", "custom") == "custom" else None
@@ -142,6 +145,50 @@ def fit_or_load(spec: ModelSpec, system: System, train, model_dir: Path, seed: i
         "dataset": train.manifest_hash, "dataset_dir": str(train.directory), "model_id": spec.id,
         "spec": _spec_key(spec, seed), "system": system.name, "fit_seconds": seconds})
     return model, seconds
+
+
+def _fit_in_worker(spec: ModelSpec, train_dir: str, model_dir: str,
+                   seed: int) -> tuple[str, float]:
+    from optimal_control.dataset import load_dataset
+
+    train = load_dataset(train_dir)
+    _, seconds = fit_or_load(spec, train.system, train, Path(model_dir), seed)
+    return spec.id, seconds
+
+
+def fit_all(cfg: ExperimentConfig, system: System, train, models_dir: Path, *,
+            quiet: bool = False) -> None:
+    """Fit the config's models that are not cached yet, ``cfg.workers`` at a time (each model
+    trains on one thread with its own seed, so the result does not depend on the workers)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    todo = []
+    for spec in cfg.models:
+        try:
+            fit_or_load(spec, system, train, models_dir / spec.id, cfg.seed, cached_only=True)
+        except LookupError:
+            todo.append(spec)
+    if not todo:
+        return
+    bar = tqdm(total=len(todo), desc="training", unit="model", disable=quiet)
+    if cfg.workers <= 1 or len(todo) == 1:
+        for spec in todo:
+            bar.set_postfix_str(spec.id)
+            fit_or_load(spec, system, train, models_dir / spec.id, cfg.seed)
+            bar.update()
+    else:
+        ctx = mp.get_context("spawn")  # torch and fork do not mix
+        with ProcessPoolExecutor(cfg.workers, mp_context=ctx) as pool:
+            futures = [pool.submit(_fit_in_worker, spec, str(train.directory),
+                                   str(models_dir / spec.id), cfg.seed) for spec in todo]
+            for fut in as_completed(futures):
+                mid, seconds = fut.result()
+                bar.set_postfix_str(f"{mid} {seconds:.0f} s")
+                bar.update()
+    bar.close()
 
 
 def _spec_key(spec: ModelSpec, seed: int) -> dict:
@@ -257,6 +304,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     _stage(f"oracle: tracking the {int(conv.sum())} exact solutions", quiet)
     oracle = rollouts("oracle", val.P[conv], val.Z[conv], {"model": "oracle"})
     oracle_success = oracle.n_success
+    fit_all(cfg, system, train, out / "models", quiet=quiet)
     rows, predictions, results, models = [], {}, {}, {}
     for spec in cfg.models:
         _stage(f"model {spec.id}", quiet)

@@ -332,7 +332,8 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
     bar.close()
     # counts over the whole phase (also the shards done in an earlier session)
     st = _load_phase(pdir, shards, ("converged", "changed", "n_warm"))
-    summary = {"phase": phase, "kind": kind, "failed": int((~st["converged"]).sum()),
+    unsolved = ~st["converged"] & (plan.subset if kind == "cold" else True)
+    summary = {"phase": phase, "kind": kind, "failed": int(unsolved.sum()),
                "improved": int(st["changed"].sum()) if kind == "sweep" else None,
                "solves_this_session": solves, "session_s": time.time() - t0}
     if phase > 0:

@@ -151,6 +151,21 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
     entities = {c.entity_path for c in reader.store().stream()}
     for mid in ("snn", "moe-kmeans-4"):
         assert any(e.startswith(f"/rollouts/{mid}/") for e in entities), mid
+    # models trained two at a time in processes equal those trained one after the other
+    import dataclasses
+
+    from moe import load_model
+
+    from eval.experiment import ExperimentConfig, fit_all
+    from optimal_control.dataset import load_dataset
+
+    train = load_dataset(out / "data" / "train")
+    serial = dataclasses.replace(ExperimentConfig.load(str(cfg)), workers=1)
+    fit_all(serial, train.system, train, tmp_path / "serial", quiet=True)
+    P = train.P[:50]
+    for mid in ("snn", "moe-kmeans-4"):
+        np.testing.assert_array_equal(load_model(tmp_path / "serial" / mid).predict(P),
+                                      load_model(out / "models" / mid).predict(P))
     t0 = time.perf_counter()
     again = reproduce_pendulum(out, config=str(cfg), quiet=True)
     assert again.rows == first.rows
