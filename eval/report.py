@@ -18,6 +18,13 @@ def _fmt(v, digits=4):
     return str(v)
 
 
+def _paper_success(r: dict) -> str:
+    ps, pn = r.get("paper_success"), r.get("paper_n")
+    if ps is None:
+        return "—"
+    return f"{ps}/{pn}" if pn else str(ps)
+
+
 def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
                 notes: list[str] = ()) -> tuple[Path, Path]:
     """Write ``<name>.json`` (the rows) and ``<name>.md`` (a table, then notes) atomically."""
@@ -30,7 +37,7 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
         lines.append(
             f"| {r['id']} | {_fmt(r['validation_error'])} | {_fmt(r.get('mse'))} | "
             f"{r['success']}/{r['n']} | {r['oracle_success']}/{r['n']} | "
-            f"{_fmt(r.get('paper_validation_error'), 3)} | {_fmt(r.get('paper_success'))} |"
+            f"{_fmt(r.get('paper_validation_error'), 3)} | {_paper_success(r)} |"
         )
     if notes:
         lines += ["", *notes]
@@ -49,6 +56,6 @@ def format_table(rows: list[dict]) -> str:
         out.append(
             f"{r['id']:<24}{_fmt(r['validation_error']):>11}{r['success']:>6}/{r['n']:<4}"
             f"{r['oracle_success']:>8}{_fmt(r.get('paper_validation_error'), 3):>11}"
-            f"{_fmt(r.get('paper_success')):>11}"
+            f"{_paper_success(r):>11}"
         )
     return "\n".join(out)

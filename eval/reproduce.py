@@ -20,7 +20,9 @@ def _difference_notes(rows: list[dict], result: ExperimentResult, tol: float) ->
     notes = []
     for r in rows:
         ps = r.get("paper_success")
-        if ps is None or abs(r["success"] - ps) <= 0.01 * r["n"]:
+        if ps is None or r.get("paper_n") not in (None, r["n"]):
+            continue  # no paper figure, or one out of another number of states
+        if abs(r["success"] - ps) <= 0.01 * r["n"]:
             continue
         failures = {k: v for k, v in r["reasons"].items() if k != "ok"}
         why = ", ".join(f"{v} {k}" for k, v in sorted(failures.items())) or "no failures"
