@@ -28,6 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from optimal_control import get_system  # noqa: E402
 from optimal_control.generate import AUTO_COLD_SAMPLES, generate  # noqa: E402
+from optimal_control.system import rk4  # noqa: E402
 
 
 def naive_solve(system, x0, goal):
@@ -46,12 +47,7 @@ def naive_solve(system, x0, goal):
     J = o.time_weight * tf
     for k in range(N - 1):
         x, u = X[:, k], U[:, k]
-        for _ in range(o.substeps):
-            k1 = f(x, u)
-            k2 = f(x + h / 2 * k1, u)
-            k3 = f(x + h / 2 * k2, u)
-            k4 = f(x + h * k3, u)
-            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x = rk4(f, x, u, h, o.substeps)
         opti.subject_to(X[:, k + 1] == x)
         J = J + dt * ca.sumsqr(ca.sqrt(ca.DM(o.control_weights)) * u)
     opti.minimize(J)

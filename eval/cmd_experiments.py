@@ -81,9 +81,9 @@ def cmd_reproduce(args) -> int:
 
 def cmd_evaluate(args) -> int:
     import numpy as np
-    from moe import ModelFileError, load_model
 
     from eval.experiment import huber, json_dump_atomic, mse
+    from moe import ModelFileError, load_model
     from optimal_control.dataset import load_dataset
     from tracking import Tracker, log_rollouts
 

@@ -52,9 +52,8 @@ def _widths(text: str | None, flag: str):
 
 
 def cmd_train(args) -> int:
-    from moe import MoEError
-
     from eval.experiment import ExperimentConfig, ModelSpec, fit_or_load
+    from moe import MoEError
     from optimal_control.dataset import load_dataset
 
     if args.out.exists() and not args.overwrite:

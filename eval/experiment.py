@@ -1,4 +1,5 @@
-"""One experiment, top to bottom: datasets -> models -> validation rollouts -> tables, figures, .rrd.
+"""One experiment, top to bottom: datasets -> models -> validation rollouts -> tables, figures,
+an .rrd.
 
 Every stage is cached under the output directory, so a second run (or a run after a kill) reuses
 what is done: datasets resume shard by shard, a model directory that loads is not retrained, and
@@ -98,7 +99,7 @@ def mse(pred: np.ndarray, target: np.ndarray) -> float:
 
 # -- stages ----------------------------------------------------------------------------------
 def build_model(spec: ModelSpec, system: System, seed: int):
-    from moe import MoE, SNN
+    from moe import SNN, MoE
 
     p = dict(spec.params)
     if spec.model == "snn":
@@ -118,7 +119,7 @@ def fit_or_load(spec: ModelSpec, system: System, train, model_dir: Path, seed: i
     """The model of ``spec`` trained on ``train``: loaded from ``model_dir`` when a model trained
     on the same dataset with the same settings is there, else fitted and saved (or, with
     ``cached_only``, LookupError)."""
-    from moe import MoE, ModelFileError, SNN
+    from moe import SNN, ModelFileError, MoE
 
     cls = SNN if spec.model == "snn" else MoE
     stale = model_dir.exists()

@@ -10,7 +10,6 @@ from eval import figures
 from eval.experiment import ExperimentConfig, ExperimentResult, run_experiment
 from eval.report import format_table, write_table
 
-
 TOLERANCES = (0.5, 1.0, 2.0, 5.0)  # multiples of the system's success tolerance
 
 

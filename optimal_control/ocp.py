@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from optimal_control.system import System
+from optimal_control.system import System, rk4
 
 #: IPOPT return statuses that count as converged.
 CONVERGED = frozenset({"Solve_Succeeded"})
@@ -96,12 +96,7 @@ class Transcription:
         J = o.time_weight * tf
         for k in range(N - 1):
             x, u = X[:, k], U[:, k]
-            for _ in range(o.substeps):
-                k1 = f(x, u)
-                k2 = f(x + h / 2 * k1, u)
-                k3 = f(x + h / 2 * k2, u)
-                k4 = f(x + h * k3, u)
-                x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x = rk4(f, x, u, h, o.substeps)
             g.append(x - X[:, k + 1])
             J = J + dt * ca.mtimes([u.T, R, u])
         g.append(X[:, N - 1] - p[nx:])

@@ -379,6 +379,17 @@ class System:
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
+def rk4(f, x, u, h, substeps: int = 1):
+    """``substeps`` RK4 steps of size h of xdot = f(x, u), u held (CasADi or numeric)."""
+    for _ in range(substeps):
+        k1 = f(x, u)
+        k2 = f(x + h / 2 * k1, u)
+        k3 = f(x + h / 2 * k2, u)
+        k4 = f(x + h * k3, u)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
 def headless_gl() -> None:
     """Without a display, tell MuJoCo/dm_control not to try GLFW (we never render)."""
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
@@ -397,7 +408,8 @@ def _check_system(s: System) -> None:
     """Validate the fields of a System; raise SystemDefinitionError naming the field."""
 
     def fail(fieldname: str, msg: str):
-        raise SystemDefinitionError(f"system {getattr(s, 'name', '?')!r}: field {fieldname!r} {msg}")
+        name = getattr(s, "name", "?")
+        raise SystemDefinitionError(f"system {name!r}: field {fieldname!r} {msg}")
 
     if not isinstance(s.name, str) or not s.name or any(c.isspace() for c in s.name):
         fail("name", f"must be a non-empty string without spaces, got {s.name!r}")

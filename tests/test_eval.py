@@ -154,9 +154,8 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
     # models trained two at a time in processes equal those trained one after the other
     import dataclasses
 
-    from moe import load_model
-
     from eval.experiment import ExperimentConfig, fit_all
+    from moe import load_model
     from optimal_control.dataset import load_dataset
 
     train = load_dataset(out / "data" / "train")

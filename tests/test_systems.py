@@ -220,8 +220,9 @@ def test_unknown_system_suggests_the_nearest(cli):
 
 
 def test_system_checks_its_fields():
-    from optimal_control.systems.pendulum import make_system
     import dataclasses
+
+    from optimal_control.systems.pendulum import make_system
 
     s = make_system()
     with pytest.raises(SystemDefinitionError, match="ocp.u_lower.*1 entries"):

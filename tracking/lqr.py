@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from optimal_control.system import System
+from optimal_control.system import System, rk4
 
 
 class PlanningModel:
@@ -29,13 +29,7 @@ class PlanningModel:
         x = ca.SX.sym("x", system.nx)
         u = ca.SX.sym("u", system.nu)
         h = self.dt / self.substeps
-        xn = x
-        for _ in range(self.substeps):
-            k1 = f(xn, u)
-            k2 = f(xn + h / 2 * k1, u)
-            k3 = f(xn + h / 2 * k2, u)
-            k4 = f(xn + h * k3, u)
-            xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        xn = rk4(f, x, u, h, self.substeps)
         fx = f(x, u)
         d = ca.densify
         self._funs = {

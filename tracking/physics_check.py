@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from optimal_control.registry import check_system
-from optimal_control.system import System, wrap_angle
+from optimal_control.system import System, rk4, wrap_angle
 
 #: the oracle check passes when at least this share of the converged exact solutions succeed
 ORACLE_MIN_RATE = 0.999
@@ -70,7 +70,8 @@ def _box_samples(rng, lower, upper, n):
 
 
 def derivative_error(system: System, n: int = 1000, seed: int = 0) -> float:
-    """Max over n seeded (x, u) of ||xdot_mujoco - xdot_casadi||_2 / max(||xdot_casadi||_2, 1e-6)."""
+    """Max over n seeded (x, u) of the relative error
+    ||xdot_mujoco - xdot_casadi||_2 / max(||xdot_casadi||_2, 1e-6)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
     X = _box_samples(rng, system.sampling.lower, system.sampling.upper, n)
     U = _box_samples(rng, system.ocp.u_lower, system.ocp.u_upper, n)
@@ -102,13 +103,8 @@ def smooth_controls(system: System, times: np.ndarray, rng) -> np.ndarray:
 def _rk4_step(system: System, h: float):
     import casadi as ca
 
-    f = system.dynamics_function()
     x, u = ca.SX.sym("x", system.nx), ca.SX.sym("u", system.nu)
-    k1 = f(x, u)
-    k2 = f(x + h / 2 * k1, u)
-    k3 = f(x + h / 2 * k2, u)
-    k4 = f(x + h * k3, u)
-    return ca.Function("rk4", [x, u], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    return ca.Function("rk4", [x, u], [rk4(system.dynamics_function(), x, u, h)])
 
 
 def state_difference(system: System, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -7,8 +7,8 @@ forward or backward: six homotopy classes, six experts.
 MuJoCo (models_xml/vehicle.xml): drive force along the body, a yaw-rate servo for curvature
 steering, and a stiff implicit lateral damper for no side slip. The damper's implicit step
 projects the velocity onto the new heading, which loses speed at O(h v theta'^2): at the 2 ms
-step the open loop drifts by up to ~0.05 over 6 s (measured; tolerance 0.1) (halving the step halves it); the derivative check
-is exact. Feedback tracking absorbs the drift.
+step the open loop drifts by up to ~0.05 over 6 s (measured; tolerance 0.1), and halving the
+step halves it; the derivative check is exact. Feedback tracking absorbs the drift.
 """
 
 from __future__ import annotations

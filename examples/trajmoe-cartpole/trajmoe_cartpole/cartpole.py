@@ -165,7 +165,7 @@ def make_system() -> System:
         ),
         # the OCP state is (qpos, qvel) = (x, theta, xdot, thetadot) and ctrl is the force
         mujoco=joint_state_map(nq=2),
-        # Measured (check_physics.py, trajmoe validate-system): xdot agrees to 2e-15 relative
+        # Measured (trajmoe validate-system): xdot agrees to 2e-15 relative
         # (1.9e-15 at 2000 samples in the box; 2.4e-15 at 20000 in |x| <= 2, any theta,
         # |xdot| <= 5, |thetadot| <= 15); the 3 s open loop (CasADi RK4 at 2 ms vs mj_step, RK4
         # at 2 ms) to 2e-14 (1.3e-9 after 10 s of near-bang-bang full force from the wide box).
