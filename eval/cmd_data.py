@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+from eval import args as args_
 from optimal_control.errors import TrajmoeError
 
 
@@ -21,7 +22,7 @@ def register(sub) -> None:
     g.add_argument("--split", default="train", choices=("train", "validation"))
     g.add_argument("--n", type=int, default=None,
                    help="number of samples (default: the system's full split)")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=args_.seed, default=0, help="seed of the samples [0]")
     g.add_argument("--workers", type=int, default=None,
                    help="parallel worker processes (local, default 1) or Ray CPUs (default: all "
                    "of the cluster)")

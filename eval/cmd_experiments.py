@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from eval import args as args_
 from optimal_control.errors import TrajmoeError
 
 
@@ -26,9 +27,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, type=Path, help="validation dataset directory")
     p.add_argument("--out", type=Path, help="directory for evaluation.json/.md [the model's]")
     p.add_argument("--rrd", type=Path, help="also log every failure and some successes here")
-    p.add_argument("--workers", type=int, default=2, help="simulation threads [2]")
-    p.add_argument("--control-rate", type=float, default=50.0, help="Hz [50]")
-    p.add_argument("--settle-time", type=float, default=2.0, help="s after tf [2]")
+    p.add_argument("--workers", type=args_.positive_int, default=2,
+                   help="simulation threads [2]")
+    p.add_argument("--control-rate", type=args_.positive_float, default=50.0, help="Hz [50]")
+    p.add_argument("--settle-time", type=args_.nonnegative_float, default=2.0,
+                   help="s after tf [2]")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_evaluate)
 
@@ -44,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, help="output directory [runs/<experiment>]")
     p.add_argument("--n", type=int, help="vehicle only: training samples (default the full "
                    "120,009; validation n // 12)")
-    p.add_argument("--workers", type=int, help="processes/threads [the config's, 2]")
+    p.add_argument("--workers", type=args_.positive_int,
+                   help="processes/threads [the config's, 2]")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_reproduce)
 
@@ -66,6 +70,10 @@ def cmd_reproduce(args) -> int:
     if args.workers is not None and args.workers < 1:
         raise TrajmoeError(f"--workers must be >= 1, got {args.workers}")
     out = args.out or Path("runs") / args.experiment
+    if args.experiment == "rl" and (args.n is not None or args.workers is not None):
+        raise TrajmoeError("--n and --workers do not apply to `reproduce rl` (its budgets are "
+                           "per region; see `trajmoe ppo train --help`)")
+    args_.writable_dir(out, "--out")
     if args.experiment == "pendulum":
         if args.n is not None:
             raise TrajmoeError("--n applies to the vehicle only (Table I uses the 61 x 21 grid)")
@@ -93,6 +101,9 @@ def cmd_evaluate(args) -> int:
         raise TrajmoeError(str(exc)) from None
     val = load_dataset(args.data)
     system = val.system
+    out = args_.writable_dir(args.out or args.model, "--out")
+    if args.rrd is not None:
+        args_.writable_file(args.rrd, "--rrd")
     if model.n_features_in_ != system.nx or model.n_outputs_ != system.trajectory_dim:
         raise TrajmoeError(
             f"model {args.model} maps {model.n_features_in_} -> {model.n_outputs_} but "
@@ -108,20 +119,20 @@ def cmd_evaluate(args) -> int:
         "success": res.n_success, "n": len(val), "oracle_success": oracle.n_success,
         "reasons": res.counts(), "tracker": tracker.settings(),
     }
-    out = args.out or args.model
-    out.mkdir(parents=True, exist_ok=True)
+    if args.rrd:  # before the reports, so a failure leaves nothing half-written
+        fail = np.flatnonzero(~res.success)
+        ok = np.flatnonzero(res.success)[:5]
+        log_rollouts(args.rrd, system, res, ids=np.sort(np.concatenate([fail, ok])),
+                     tracker=tracker, workers=args.workers)
     json_dump_atomic(result, out / "evaluation.json")
     md = (f"# Evaluation of {args.model}\n\n| metric | value |\n|---|---|\n"
           f"| validation error (Huber) | {result['validation_error']:.4f} |\n"
           f"| MSE | {result['mse']:.4f} |\n"
           f"| success | {result['success']}/{result['n']} |\n"
           f"| oracle success | {result['oracle_success']}/{result['n']} |\n")
-    (out / "evaluation.md").write_text(md)
-    if args.rrd:
-        fail = np.flatnonzero(~res.success)
-        ok = np.flatnonzero(res.success)[:5]
-        log_rollouts(args.rrd, system, res, ids=np.sort(np.concatenate([fail, ok])),
-                     tracker=tracker, workers=args.workers)
+    tmp = out / "evaluation.md.tmp"
+    tmp.write_text(md)
+    os.replace(tmp, out / "evaluation.md")
     if args.json:
         print(json.dumps(result, indent=2))
     else:

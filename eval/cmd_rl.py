@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 
+from eval import args as args_
 from optimal_control.errors import TrajmoeError
 
 REGIONS = ("small", "medium", "medhard", "full")
@@ -38,12 +39,12 @@ def register(sub) -> None:
     t.add_argument("--out", default=None, metavar="DIR",
                    help="run directory (default runs/rl/<system>-<region>-s<seed>)")
     t.add_argument("--system", default="vehicle", help="registered system [vehicle]")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=args_.seed, default=0, help="training seed [0]")
     t.add_argument("--n-envs", type=int, default=None, help="parallel environments [8]")
     t.add_argument("--vec", default="dummy", choices=("dummy", "subproc"),
                    help="DummyVecEnv (one process) or SubprocVecEnv [dummy]")
     t.add_argument("--checkpoint-every", type=int, default=100_000, metavar="STEPS")
-    t.add_argument("--threads", type=int, default=1, help="torch threads [1]")
+    t.add_argument("--threads", type=args_.positive_int, default=1, help="torch threads [1]")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 
@@ -57,8 +58,10 @@ def register(sub) -> None:
     e.add_argument("--model", required=True, metavar="DIR", help="a `ppo train` run directory")
     e.add_argument("--n", type=int, default=None,
                    help="evaluation states (default 10000 on full, else 200)")
-    e.add_argument("--seed", type=int, default=0, help="seed of the evaluation states [0]")
-    e.add_argument("--threads", type=int, default=1, help="simulation threads [1]")
+    e.add_argument("--seed", type=args_.seed, default=0,
+                   help="seed of the evaluation states [0]")
+    e.add_argument("--threads", type=args_.positive_int, default=1,
+                   help="simulation threads [1]")
     e.add_argument("--json", action="store_true", help="print JSON")
     e.set_defaults(func=cmd_evaluate)
 
@@ -70,7 +73,8 @@ def cmd_train(args) -> int:
         v = getattr(args, name)
         if v is not None and v < 1:
             raise TrajmoeError(f"--{name.replace('_', '-')} must be a positive integer, got {v}")
-    out = args.out or f"runs/rl/{args.system}-{args.region}-s{args.seed}"
+    out = args_.writable_dir(args.out or f"runs/rl/{args.system}-{args.region}-s{args.seed}",
+                             "--out")
     r = train(args.region, out=out, system=args.system, steps=args.steps, seed=args.seed,
               n_envs=args.n_envs, vec=args.vec, checkpoint_every=args.checkpoint_every,
               threads=args.threads, progress=not args.quiet)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from eval import args as args_
 from optimal_control.errors import TrajmoeError
 from optimal_control.registry import Registry, get_system
 
@@ -42,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="seeded validation states solved exactly and tracked for (d); 0 skips "
                    "it [20]")
     p.add_argument("--workers", type=int, default=2, help="rollout threads for (d) [2]")
-    p.add_argument("--seed", type=int, default=0, help="seed of the samples [0]")
+    p.add_argument("--seed", type=args_.seed, default=0, help="seed of the samples [0]")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_validate)
 

@@ -7,6 +7,7 @@ import json
 import time
 from pathlib import Path
 
+from eval import args as args_
 from optimal_control.errors import TrajmoeError
 
 CLUSTERINGS = ("custom", "kmeans", "pca-kmeans", "random")
@@ -29,13 +30,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--k", type=int, help="number of experts [the system's n_experts]")
     p.add_argument("--retrain", choices=("none", "argmax", "softmax"), default="none",
                    help="retraining after individual training [none]")
-    p.add_argument("--eps", type=float, default=1.0, help="softmax temperature [1.0]")
+    p.add_argument("--eps", type=args_.positive_float, default=1.0,
+                   help="softmax temperature [1.0]")
     p.add_argument("--hidden", type=str, help="SNN hidden widths, e.g. 300 or 200,200")
     p.add_argument("--classifier-hidden", type=str, help="classifier hidden widths, e.g. 50")
     p.add_argument("--regressor-hidden", type=str,
                    help="regressor hidden widths, e.g. 20, or scaled:H")
-    p.add_argument("--max-epochs", type=int, help="epoch budget of each stage")
-    p.add_argument("--seed", type=int, default=0, help="[0]")
+    p.add_argument("--max-epochs", type=args_.positive_int, help="epoch budget of each stage")
+    p.add_argument("--seed", type=args_.seed, default=0, help="[0]")
     p.add_argument("--overwrite", action="store_true", help="replace an existing model")
     p.set_defaults(func=cmd_train)
 
@@ -58,6 +60,10 @@ def cmd_train(args) -> int:
 
     if args.out.exists() and not args.overwrite:
         raise TrajmoeError(f"{args.out} exists; pass --overwrite to replace it")
+    if args.out.exists() and not (args.out / "model.json").is_file():
+        raise TrajmoeError(f"--out {args.out} is not a model directory; --overwrite only "
+                           "replaces a model")
+    args_.writable_dir(args.out.parent, "the directory of --out")
     if args.k is not None and args.k < 1:
         raise TrajmoeError(f"--k must be >= 1, got {args.k}")
     train = load_dataset(args.data)

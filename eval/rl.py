@@ -18,6 +18,7 @@ Requires the ``rl`` extra (stable-baselines3, gymnasium).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -258,6 +259,33 @@ def _truncate_curve(out: Path, steps: int) -> None:
     path.write_text("".join(r + "\n" for r in rows), encoding="utf-8")
 
 
+def _read_json(path: Path) -> dict:
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise TrajmoeError(f"{path} is corrupted ({exc}); delete its run directory and "
+                           "retrain") from None
+    if not isinstance(doc, dict):
+        raise TrajmoeError(f"{path} is corrupted (not a JSON object); delete its run directory "
+                           "and retrain")
+    return doc
+
+
+@contextlib.contextmanager
+def _corruption_is_an_error(path: Path):
+    """A corrupted checkpoint or model file becomes one clear error, not a traceback."""
+    import pickle
+    import zipfile
+
+    try:
+        yield
+    except (ValueError, OSError, EOFError, KeyError, pickle.UnpicklingError,
+            zipfile.BadZipFile) as exc:
+        raise TrajmoeError(f"{path} (or the VecNormalize file beside it) is corrupted: "
+                           f"{' '.join(str(exc).split())[:200]}; delete it to resume from the "
+                           "previous checkpoint, or retrain") from None
+
+
 def train(region: str, *, out: str | os.PathLike, system: str = "vehicle",
           steps: int | None = None, seed: int = 0, n_envs: int | None = None,
           vec: str = "dummy", checkpoint_every: int = 100_000, keep_checkpoints: int = 3,
@@ -290,8 +318,11 @@ def train(region: str, *, out: str | os.PathLike, system: str = "vehicle",
     out = Path(out)
     identity = {"system": system, "region": region, "seed": int(seed), "hyperparams": hp}
     cfg_path = out / "config.json"
+    if out.is_dir() and any(out.iterdir()) and not cfg_path.exists():
+        raise TrajmoeError(f"{out} exists and is not a PPO run directory; choose an empty or "
+                           "new --out")
     if cfg_path.exists():
-        old = json.loads(cfg_path.read_text(encoding="utf-8"))
+        old = _read_json(cfg_path)
         if {k: old.get(k) for k in identity} != identity:
             diff = [k for k in identity if old.get(k) != identity[k]]
             raise TrajmoeError(
@@ -299,13 +330,13 @@ def train(region: str, *, out: str | os.PathLike, system: str = "vehicle",
                 "--out or delete it"
             )
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, int(threads)))
+    torch.set_num_threads(int(threads))
 
     # a finished run
     final_zip, final_pkl = out / "model.zip", out / "vecnormalize.pkl"
     cfg = {**identity, "budget": budget, "versions": _versions(), "timesteps": 0}
     if cfg_path.exists():
-        cfg = {**json.loads(cfg_path.read_text(encoding="utf-8")), "budget": budget}
+        cfg = {**_read_json(cfg_path), "budget": budget}
     if final_zip.exists() and final_pkl.exists() and cfg.get("timesteps", 0) >= budget:
         return TrainResult(out, cfg["timesteps"], budget, 0.0, 0.0, cfg["timesteps"], cfg)
 
@@ -317,9 +348,10 @@ def train(region: str, *, out: str | os.PathLike, system: str = "vehicle",
     venv = make_vec_env(system, region, hp["n_envs"], seed + (resumed_from or 0), vec)
     if ck is not None:
         resumed_from, zip_path, pkl_path = ck
-        venv = VecNormalize.load(str(pkl_path), venv)
-        venv.training, venv.norm_reward = True, hp["normalize_reward"]
-        model = PPO.load(zip_path, env=venv, device="cpu")
+        with _corruption_is_an_error(zip_path):
+            venv = VecNormalize.load(str(pkl_path), venv)
+            venv.training, venv.norm_reward = True, hp["normalize_reward"]
+            model = PPO.load(zip_path, env=venv, device="cpu")
         if model.num_timesteps != resumed_from:
             model.num_timesteps = resumed_from
         _truncate_curve(out, resumed_from)
@@ -391,7 +423,7 @@ class Policy:
         if not cfg_path.exists():
             raise TrajmoeError(f"{run} is not a PPO run directory (no config.json); train one "
                                "with `trajmoe ppo train`")
-        self.config = json.loads(cfg_path.read_text(encoding="utf-8"))
+        self.config = _read_json(cfg_path)
         if (run / "model.zip").exists() and (run / "vecnormalize.pkl").exists():
             zip_path, pkl_path = run / "model.zip", run / "vecnormalize.pkl"
             self.timesteps = int(self.config.get("timesteps", 0))
@@ -400,11 +432,12 @@ class Policy:
             if ck is None:
                 raise TrajmoeError(f"{run} has no model yet (no final model, no checkpoint)")
             self.timesteps, zip_path, pkl_path = ck
-        self.model = PPO.load(zip_path, device="cpu")
         import pickle
 
-        with open(pkl_path, "rb") as fh:
-            vn = pickle.load(fh)         # a VecNormalize without its venv: only the statistics
+        with _corruption_is_an_error(zip_path):
+            self.model = PPO.load(zip_path, device="cpu")
+            with open(pkl_path, "rb") as fh:
+                vn = pickle.load(fh)     # a VecNormalize without its venv: only the statistics
         self._norm: VecNormalize = vn
         self._norm.training = False
         self.system_name = self.config["system"]

@@ -179,8 +179,13 @@ def content_hash(manifest: dict) -> str:
 
 def read_manifest(directory: str) -> dict:
     path = os.path.join(directory, MANIFEST)
+    if os.path.isfile(directory):
+        raise DatasetError(f"{directory!r} is a file, not a dataset directory")
     if not os.path.isdir(directory):
         raise DatasetError(f"dataset directory {directory!r} does not exist")
+    if os.path.exists(os.path.join(directory, "model.json")):
+        raise DatasetError(f"{directory!r} is a model directory (model.json), not a dataset; "
+                           "pass it as --model")
     if not os.path.exists(path):
         work = os.path.join(directory, ".work")
         hint = (" (generation is unfinished: rerun the same `trajmoe generate` command to resume)"
@@ -191,8 +196,17 @@ def read_manifest(directory: str) -> dict:
             manifest = json.load(fh)
     except (OSError, ValueError) as exc:
         raise DatasetError(f"{path}: unreadable manifest ({exc})") from None
-    if manifest.get("format") != FORMAT:
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise DatasetError(f"{path}: not a trajmoe dataset manifest")
+    shards = manifest.get("shards")
+    for key in ("system", "split", "n", "seed", "settings_hash", "shards"):
+        if key not in manifest:
+            raise DatasetError(f"{path}: corrupted manifest (no {key!r}); delete the directory "
+                               "and rerun `trajmoe generate`")
+    if not isinstance(shards, list) or not all(
+            isinstance(s, dict) and {"file", "sha256", "rows"} <= set(s) for s in shards):
+        raise DatasetError(f"{path}: corrupted manifest (bad 'shards'); delete the directory "
+                           "and rerun `trajmoe generate`")
     if manifest.get("format_version", 0) > FORMAT_VERSION:
         raise DatasetError(f"{path}: format version {manifest.get('format_version')} is newer "
                            f"than this trajmoe understands ({FORMAT_VERSION}); upgrade trajmoe")

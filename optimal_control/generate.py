@@ -117,6 +117,10 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
                       "codegen": bool(jit)},
     }
     out = os.fspath(out)
+    if not out:
+        raise TrajmoeError("--out must not be empty")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise TrajmoeError(f"--out {out!r} is a file; pass a directory")
     work = os.path.join(out, WORK)
     run_path = os.path.join(work, "run.json")
     if os.path.exists(os.path.join(out, ds_mod.MANIFEST)):
@@ -129,8 +133,14 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
             f"n={manifest['n']} seed={manifest['seed']}); choose another --out or delete it")
     lock = _lock(work, out) if os.path.isdir(work) else None  # one writer per directory
     if os.path.exists(run_path):
-        with open(run_path, encoding="utf-8") as fh:
-            previous = json.load(fh)
+        try:
+            with open(run_path, encoding="utf-8") as fh:
+                previous = json.load(fh)
+            if not isinstance(previous, dict):
+                raise ValueError("not a JSON object")
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"{run_path} is corrupted ({exc}); delete {out!r} and rerun "
+                               "the command") from None
         if not _same(previous, config):
             raise DatasetError(
                 f"{out!r} holds an unfinished run of something else ({previous['system']} "
@@ -139,7 +149,11 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     elif os.path.isdir(out) and os.listdir(out):
         raise DatasetError(f"{out!r} exists and is not a trajmoe dataset directory; "
                            f"choose an empty or new --out")
-    os.makedirs(work, exist_ok=True)
+    try:
+        os.makedirs(work, exist_ok=True)
+    except OSError as exc:
+        raise TrajmoeError(f"cannot create --out {out!r}: {exc.strerror}; choose a writable "
+                           "directory") from None
     if lock is None:  # held until this function returns or the process dies
         lock = _lock(work, out)
     if not os.path.exists(run_path):

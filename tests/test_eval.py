@@ -47,7 +47,17 @@ def test_train_then_evaluate_through_the_cli(small_data, cli, tmp_path):
 
 def test_bad_inputs_are_one_line_exit_2(small_data, cli, tmp_path):
     root, _, _ = small_data
+    afile = tmp_path / "afile"
+    afile.write_text("x")
     for argv, needle in [
+        (("systems", "--bogus"), "unrecognized arguments: --bogus"),
+        (("validate-system", "pendulum", "--seed", "-1"), "--seed"),
+        (("evaluate", "--model", root / "val", "--data", root / "val", "--workers", "0"),
+         "--workers"),
+        (("generate", "pendulum", "--out", afile, "--n", "2"), "is a file"),
+        (("reproduce", "pendulum", "--out", "/proc/no/such"), "cannot create --out"),
+        (("train", "--data", root / "val", "--out", "/proc/no/such/m"), "cannot create"),
+        (("dataset", "info", afile), "is a file"),
         (("train", "--data", tmp_path / "nothing", "--out", tmp_path / "m"), "nothing"),
         (("evaluate", "--model", tmp_path / "nomodel", "--data", root / "val"), "nomodel"),
         (("reproduce", "pendulum", "--n", "5"), "vehicle only"),
@@ -56,6 +66,7 @@ def test_bad_inputs_are_one_line_exit_2(small_data, cli, tmp_path):
         res = cli(*argv)
         assert res.returncode == 2, (argv, res.stderr)
         assert needle in res.stderr and "Traceback" not in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
 
 
 def test_rollout_cache_round_trips_and_checks_its_key(small_data, tmp_path):
