@@ -73,15 +73,25 @@ def test_kill_9_three_times_then_resume_equals_uninterrupted(reference, tmp_path
             f"workers=2, progress=False)\n")
     env = {**os.environ, "PYTHONPATH": ROOT}
     rng = random.Random(1234)
+
+    def shards_written():
+        return sum(len(f) for _, _, f in os.walk(out)) if out.exists() else 0
+
     kills = 0
     for _ in range(3):
+        # kill at a random moment after the run has made new progress (whatever the machine's
+        # speed), so every kill lands mid-run
+        before = shards_written()
         proc = subprocess.Popen([sys.executable, "-c", code], env=env, start_new_session=True)
-        time.sleep(rng.uniform(1.5, 5.0))
+        deadline = time.monotonic() + 120
+        while proc.poll() is None and shards_written() <= before and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 0.3))
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers, mid-write or not
             kills += 1
         proc.wait()
-    assert kills >= 1
+    assert kills >= 2
     subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
     ds = load_dataset(out)
     assert _shard_digests(ds) == _shard_digests(reference)
