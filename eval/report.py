@@ -31,7 +31,8 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
     out_dir.mkdir(parents=True, exist_ok=True)
     js, md = out_dir / f"{name}.json", out_dir / f"{name}.md"
     lines = [f"# {title}", "",
-             "| model | validation error (Huber) | MSE | success | oracle | paper error | paper success |",
+             "| model | validation error (Huber) | MSE | success | oracle | paper error "
+             "| paper success |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
@@ -50,7 +51,8 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
 
 def format_table(rows: list[dict]) -> str:
     """A plain-text table for the terminal."""
-    head = f"{'model':<24}{'val. error':>11}{'success':>10}{'oracle':>9}{'paper err':>11}{'paper succ':>11}"
+    head = (f"{'model':<24}{'val. error':>11}{'success':>10}{'oracle':>9}{'paper err':>11}"
+            f"{'paper succ':>11}")
     out = [head, "-" * len(head)]
     for r in rows:
         out.append(

@@ -90,6 +90,18 @@ def _pendulum_figures(*, system, train, val, models, results, out: Path) -> dict
     return files
 
 
+def _report(result: ExperimentResult, out: Path, name: str, title: str,
+            notes: list[str]) -> ExperimentResult:
+    """Write ``<name>.md``/``.json`` with ``notes`` and the wall time; print the table."""
+    notes = [*notes, "", f"Wall time of this run: {result.seconds:.0f} s (cached stages are "
+             "reused)."]
+    js, md = write_table(result.rows, out, name, title=title, notes=notes)
+    result.files.update(table_json=str(js), table_md=str(md))
+    print(format_table(result.rows))
+    print(f"\nwrote {md}, {js} and figures/.rrd in {out} ({result.seconds:.0f} s)")
+    return result
+
+
 def reproduce_pendulum(out: Path, *, workers: int | None = None, quiet: bool = False,
                        config: str = "pendulum") -> ExperimentResult:
     """Paper Table I: nine models, 1000 validation rollouts each -> table1.md / table1.json.
@@ -118,7 +130,8 @@ def reproduce_pendulum(out: Path, *, workers: int | None = None, quiet: bool = F
         f"{system.success_tolerance:g} of any upright (‖(wrap(θ − π), ω)‖₂).",
     ]
     if custom and custom.get("classifier_accuracy") is not None:
-        notes.append(f"MoE custom classifier held-out accuracy: {custom['classifier_accuracy']:.4f}.")
+        notes.append("MoE custom classifier held-out accuracy: "
+                     f"{custom['classifier_accuracy']:.4f}.")
     diffs = _difference_notes(result.rows, result, system.success_tolerance)
     if diffs:
         notes += ["", "## Where we differ from the paper", "", *diffs]
@@ -127,13 +140,7 @@ def reproduce_pendulum(out: Path, *, workers: int | None = None, quiet: bool = F
               f"{system.success_tolerance:g}; the paper does not state its pendulum threshold):",
               "", *tolerance_table(result, system.success_tolerance)]
     notes += ["", "## k-means clusters", *sections]
-    notes += ["", f"Wall time of this run: {result.seconds:.0f} s (cached stages are reused)."]
-    js, md = write_table(result.rows, out, "table1", title="Table I — pendulum swing-up",
-                         notes=notes)
-    result.files.update(table_json=str(js), table_md=str(md))
-    print(format_table(result.rows))
-    print(f"\nwrote {md}, {js} and figures/.rrd in {out} ({result.seconds:.0f} s)")
-    return result
+    return _report(result, out, "table1", "Table I — pendulum swing-up", notes)
 
 
 def reproduce_vehicle(out: Path, *, n: int | None = None, workers: int | None = None,
@@ -153,10 +160,4 @@ def reproduce_vehicle(out: Path, *, n: int | None = None, workers: int | None = 
     diffs = _difference_notes(result.rows, result, 0.5)
     if diffs:
         notes += ["", "## Where we differ from the paper", "", *diffs]
-    notes += ["", f"Wall time of this run: {result.seconds:.0f} s (cached stages are reused)."]
-    js, md = write_table(result.rows, out, "vehicle", title="Vehicle — rollout success",
-                         notes=notes)
-    result.files.update(table_json=str(js), table_md=str(md))
-    print(format_table(result.rows))
-    print(f"\nwrote {md}, {js} and figures/.rrd in {out} ({result.seconds:.0f} s)")
-    return result
+    return _report(result, out, "vehicle", "Vehicle — rollout success", notes)

@@ -123,7 +123,28 @@ def _run_fill(tr, task: dict) -> dict:
     changed, so the first sweep tries all neighbours."""
     P = np.asarray(task["P"], float)
     st = {k: np.array(v, copy=True) for k, v in task["state"].items()}
-    cand = task["candidates"]
+    _solve_candidates(tr, st, P, task["candidates"], int(task["phase"]))
+    for i in np.flatnonzero(np.asarray(task["fill_mask"]) & ~st["converged"]):
+        _cold_starts(tr, st, int(i), P[i])
+    st["changed"][:] = st["converged"]
+    st["index"] = np.asarray(task["indices"], dtype=np.int64)
+    return st
+
+
+def _run_sweep(tr, task: dict) -> dict:
+    """Re-solve each sample of the shard from its candidate neighbours' solutions."""
+    P = np.asarray(task["P"], float)
+    st = {k: np.array(v, copy=True) for k, v in task["state"].items()}
+    # candidate rows: position in shard, neighbour index, goal, z, lam_x, lam_g
+    st["changed"][:] = _solve_candidates(tr, st, P, task["candidates"], int(task["phase"]))
+    st["index"] = np.asarray(task["indices"], dtype=np.int64)
+    return st
+
+
+def _solve_candidates(tr, st: dict, P: np.ndarray, cand: dict, phase: int) -> np.ndarray:
+    """Warm solves of the candidate rows into ``st`` (cheaper converged results replace the
+    current ones); returns the mask of samples that improved."""
+    improved = np.zeros(len(P), dtype=bool)
     for c in range(len(cand["pos"])):
         i = int(cand["pos"][c])
         g = int(cand["goal"][c])
@@ -137,41 +158,10 @@ def _run_fill(tr, task: dict) -> dict:
         elif improves(r.cost, st["cost"][i]):
             _take(st, i, r, g)
             st["start"][i] = -1
-            st["source_sweep"][i] = int(task["phase"])
+            st["source_sweep"][i] = phase
             st["source_neighbour"][i] = int(cand["neighbour"][c])
-    for i in np.flatnonzero(np.asarray(task["fill_mask"]) & ~st["converged"]):
-        _cold_starts(tr, st, int(i), P[i])
-    st["changed"][:] = st["converged"]
-    st["index"] = np.asarray(task["indices"], dtype=np.int64)
-    return st
-
-
-def _run_sweep(tr, task: dict) -> dict:
-    """Re-solve each sample of the shard from its candidate neighbours' solutions."""
-    P = np.asarray(task["P"], float)
-    st = {k: np.array(v, copy=True) for k, v in task["state"].items()}
-    st["changed"][:] = False
-    cand = task["candidates"]  # rows: position in shard, neighbour index, goal, z, lam_x, lam_g
-    sweep = int(task["phase"])
-    for c in range(len(cand["pos"])):
-        i = int(cand["pos"][c])
-        g = int(cand["goal"][c])
-        r = tr.solve(P[i], g, cand["z"][c], cand["lam_x"][c].astype(float),
-                     cand["lam_g"][c].astype(float))
-        st["n_warm"][i] += 1
-        st["warm_iterations"][i] += r.iterations
-        st["warm_time"][i] += r.time
-        if not r.converged:
-            st["warm_failed"][i] += 1
-            continue
-        if improves(r.cost, st["cost"][i]):
-            _take(st, i, r, g)
-            st["start"][i] = -1
-            st["source_sweep"][i] = sweep
-            st["source_neighbour"][i] = int(cand["neighbour"][c])
-            st["changed"][i] = True
-    st["index"] = np.asarray(task["indices"], dtype=np.int64)
-    return st
+            improved[i] = True
+    return improved
 
 
 def _take(st: dict, i: int, r, goal: int) -> None:

@@ -126,7 +126,8 @@ DEFECTS = {
         import dataclasses
         from optimal_control.systems.pendulum import make_system as _make
         def make_system():
-            return dataclasses.replace(_make(), name="badmjcf", mjcf="<mujoco><worldbody><bodyy/></worldbody></mujoco>")
+            return dataclasses.replace(
+                _make(), name="badmjcf", mjcf="<mujoco><worldbody><bodyy/></worldbody></mujoco>")
     """),
     "dim_mismatch": textwrap.dedent("""
         import dataclasses
@@ -177,7 +178,8 @@ def test_cli_defect_is_one_line_exit_2(defect, defect_files, cli):
     assert len(lines) == 1 and EXPECTED[defect] in lines[0] and "Traceback" not in res.stderr
     listing = cli("systems", "--system", defect_files[defect])
     assert listing.returncode == 0
-    assert "BROKEN" in listing.stdout and "pendulum" in listing.stdout and "vehicle" in listing.stdout
+    assert "BROKEN" in listing.stdout
+    assert "pendulum" in listing.stdout and "vehicle" in listing.stdout
 
 
 def test_broken_entry_point_plugin_does_not_stop_the_listing(tmp_path, cli):
@@ -199,7 +201,8 @@ def test_broken_entry_point_plugin_does_not_stop_the_listing(tmp_path, cli):
     assert not rows["ghost"]["healthy"] and "no_such_dependency_abc" in rows["ghost"]["error"]
     assert "brokenplugin 0.1" in rows["ghost"]["source"]
     res = cli("validate-system", "ghost", env=env)
-    assert res.returncode == 2 and "ghost" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert res.returncode == 2 and "ghost" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
 
 
 def test_misnamed_entry_point_is_a_defect():
