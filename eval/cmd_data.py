@@ -36,6 +36,10 @@ def register(sub) -> None:
                    help="share of samples solved from every cold start (default: all when "
                    "n <= 10000, else a seeded subset of 10000); the rest start warm from the "
                    "nearest of them")
+    g.add_argument("--per-class", type=int, default=None, metavar="M",
+                   help="in the fill and the sweeps, re-solve from at most M neighbours of each "
+                   "expert class, nearest first (0: all; default 2 when a cold subset is used, "
+                   "else 0)")
     g.add_argument("--no-codegen", action="store_true",
                    help="do not compile the NLP functions with gcc (slower)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -60,7 +64,7 @@ def cmd_generate(args) -> int:
         args.system, args.out, split=args.split, n=args.n, seed=args.seed,
         workers=args.workers, backend=args.backend, address=args.address,
         neighbours=args.neighbours, max_sweeps=args.max_sweeps,
-        cold_fraction=args.cold_fraction, jit=not args.no_codegen,
+        cold_fraction=args.cold_fraction, per_class=args.per_class, jit=not args.no_codegen,
         progress=not args.quiet,
     )
     print(format_info(ds.info()))
@@ -117,6 +121,10 @@ def format_info(i: dict) -> str:
                      f"samples; "
                      f"{i['best_from_fill']} filled warm from their nearest")
     lines.append(f"  sweeps     {sw}; best found by a sweep: {i['best_from_sweep']}")
+    if i.get("warm_solves") is not None:
+        limit = (f", at most {i['per_class']} neighbours per expert class" if i.get("per_class")
+                 else "")
+        lines.append(f"  solves     {i['cold_solves']} cold, {i['warm_solves']} warm{limit}")
     if "audit" in i:
         a = i["audit"]
         lines.append(f"  audit      {a['optimal']}/{a['checked']} samples globally optimal "

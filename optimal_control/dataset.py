@@ -321,6 +321,9 @@ def summarize(ds: Dataset) -> dict:
         "best_from_sweep": from_sweep,
         "best_from_fill": from_fill,
         "cold_samples": m.get("counts", {}).get("cold_samples"),
+        "cold_solves": m.get("counts", {}).get("cold_solves"),
+        "warm_solves": m.get("counts", {}).get("warm_solves"),
+        "per_class": m.get("generator", {}).get("per_class"),
         "samples_with_one_best_start": int(_n_single_best(
             ds.meta["start_cost"][conv & tried], ds.meta["cost"][conv & tried])),
         "samples_cold_tried": int(tried.sum()),

@@ -28,6 +28,7 @@ from optimal_control.ocp import COLD_OPTIONS, WARM_OPTIONS
 
 WORK = ".work"
 AUTO_COLD_SAMPLES = 10_000
+DEFAULT_PER_CLASS = 2  # candidates per expert class in the fill and sweeps of large sets
 STATE_KEYS = ("z", "lam_x", "lam_g", "cost", "goal", "start", "converged", "source_sweep",
               "source_neighbour", "changed", "n_warm", "warm_iterations", "warm_failed",
               "warm_time", "start_status", "start_iterations", "start_cost", "start_time")
@@ -71,14 +72,16 @@ class _Progress:
 def generate(spec: str, out: str, *, split: str = "train", n: int | None = None, seed: int = 0,
              workers: int | None = 1, backend: str = "local", address: str | None = None,
              neighbours: int = 8, max_sweeps: int = 6, shard_size: int | None = None,
-             cold_fraction: float | None = None, fill_neighbours: int = 4,
-             jit: bool = True, progress: bool = True):
+             cold_fraction: float | None = None, fill_neighbours: int = 8,
+             per_class: int | None = None, jit: bool = True, progress: bool = True):
     """Generate (or resume, or find complete) the dataset of system ``spec`` into ``out``.
 
     ``cold_fraction``: share of the samples solved from every cold start (default: all when
     n <= 10,000, else a seeded subset of 10,000); the others are first solved warm from their
     ``fill_neighbours`` nearest cold-solved samples (all cold starts when none converges), then
-    everything is swept.
+    everything is swept. ``per_class``: in the fill and the sweeps, try at most this many of the
+    candidate neighbours of each expert class, nearest first (0: all; default 2 when only a
+    subset is solved cold, else 0).
 
     Returns the loaded Dataset. Raises TrajmoeError for user errors (unknown system, bad
     arguments, a directory that holds something else).
@@ -96,6 +99,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         raise TrajmoeError(f"--workers must be >= 1, got {workers}")
     if neighbours < 0 or max_sweeps < 0:
         raise TrajmoeError("--neighbours and --max-sweeps must be >= 0")
+    if per_class is not None and per_class < 0:
+        raise TrajmoeError(f"--per-class must be >= 0, got {per_class}")
     system = get_system(spec)
     backend_obj = make_backend(backend, workers, address)  # validates before anything is written
     P = np.asarray(system.parameters(split, n, seed), dtype=float)
@@ -106,6 +111,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     if not 0.0 < cold_fraction <= 1.0:
         raise TrajmoeError(f"--cold-fraction must be in (0, 1], got {cold_fraction}")
     partial = cold_fraction < 1.0
+    if per_class is None:
+        per_class = DEFAULT_PER_CLASS if partial else 0
     n_shards = math.ceil(n / shard_size)
     config = {
         "system": system.name, "system_spec": spec, "settings_hash": system.settings_hash(),
@@ -116,6 +123,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
                       "fill_neighbours": int(fill_neighbours) if partial else None,
                       "codegen": bool(jit)},
     }
+    if per_class:  # absent when unlimited (datasets made before the option stay valid)
+        config["generator"]["per_class"] = int(per_class)
     out = os.fspath(out)
     if not out:
         raise TrajmoeError("--out must not be empty")
@@ -171,7 +180,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     clock = _Clock(work)
     shards = [np.arange(s * shard_size, min(n, (s + 1) * shard_size)) for s in range(n_shards)]
     subset = solve.cold_subset(n, cold_fraction, seed)
-    plan = _Plan(subset, fill_neighbours, partial)
+    plan = _Plan(subset, fill_neighbours, partial, per_class)
 
     with backend_obj as be:
         state = None
@@ -229,8 +238,9 @@ def _lock(work: str, out: str):
 
 
 class _Plan:
-    def __init__(self, subset, fill_k, partial):
+    def __init__(self, subset, fill_k, partial, per_class):
         self.subset, self.fill_k, self.partial = subset, fill_k, partial
+        self.per_class = per_class
 
     def kind(self, phase: int) -> str:
         if phase == 0:
@@ -301,6 +311,8 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
         desc = "cold starts" if not plan.partial else (
             f"cold starts ({int(plan.subset.sum())} samples)")
     elif kind == "fill":
+        labels = solve.state_labels(system, prev) if plan.per_class else None
+
         def tasks():
             for s in todo:
                 rows = shards[s]
@@ -309,18 +321,20 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
                        "state": {key: prev[key][rows] for key in STATE_KEYS},
                        "fill_mask": ~plan.subset[rows],
                        "candidates": solve.fill_candidates(system, P, plan.subset, prev, rows,
-                                                           plan.fill_k)}
+                                                           plan.fill_k, labels, plan.per_class)}
         total = len(P)
         desc = "fill from cold neighbours"
     else:
         nbrs = solve.neighbour_graph(system, P, k)
+        labels = solve.state_labels(system, prev) if plan.per_class else None
 
         def tasks():
             for s in todo:
                 rows = shards[s]
                 yield {"phase": phase, "spec": spec, "library": library, "indices": rows,
                        "P": P[rows], "state": {key: prev[key][rows] for key in STATE_KEYS},
-                       "candidates": solve.sweep_candidates(prev, nbrs, rows)}
+                       "candidates": solve.sweep_candidates(prev, nbrs, rows, labels,
+                                                            plan.per_class)}
         total = len(P)
         desc = f"sweep {phase - (1 if plan.partial else 0)}"
     bar = _Progress(progress, total, desc, initial=done_rows)

@@ -5,9 +5,18 @@ the cheapest converged solve wins. Phase s >= 1 (sweep s): every sample i is re-
 (primal + multipliers) from the phase s-1 solution of each of its k nearest neighbours (in the
 parameter space scaled by the sampling box) whose solution changed in phase s-1 (in sweep 1: all
 of them), with the neighbour's goal; the cheapest converged result replaces sample i's when it is
-cheaper by more than ``IMPROVE_RTOL``. Each phase reads only the previous phase, so the result does
-not depend on the number of workers or on the order in which tasks complete. Sweeps stop when one
-improves nothing (a fixed point: no neighbour's solution is cheaper) or after ``max_sweeps``.
+cheaper by more than ``IMPROVE_RTOL``. Each phase reads only the previous phase, so the result
+does not depend on the number of workers or on the order in which tasks complete. Sweeps stop
+when one improves nothing (a fixed point: no neighbour's solution is cheaper) or after
+``max_sweeps``.
+
+Large sets solve only a seeded subset cold, then "fill" every other sample warm from its nearest
+cold-solved samples. With ``per_class`` = m > 0 the fill and the sweeps try only the m nearest
+candidates of each expert class (``System.labels``): neighbours of one class mostly lead to the
+same local optimum. On the vehicle's 120,009 samples, the nearest one of its class found 1355 of
+the 1432 improvements of a first sweep over all 8 neighbours, at 1.2 instead of 8 solves per
+sample; with m = 2 the whole set took 580,218 warm solves instead of 1,412,738, and the two
+results differ on 51 samples (the exhaustive one cheaper on 36).
 
 Work is split into shards of consecutive sample indices; a task is (phase, shard) and is
 self-contained (it carries the parameters and the neighbour solutions it needs), so the same task
@@ -209,8 +218,9 @@ def cold_subset(n: int, fraction: float, seed: int) -> np.ndarray:
 
 
 def fill_candidates(system: System, P: np.ndarray, subset: np.ndarray, state: dict,
-                    rows: np.ndarray, k: int) -> dict:
-    """For samples ``rows`` outside ``subset``: their k nearest subset samples that converged."""
+                    rows: np.ndarray, k: int, labels=None, per_class: int = 0) -> dict:
+    """For samples ``rows`` outside ``subset``: their k nearest subset samples that converged
+    (at most ``per_class`` of each label when per_class > 0)."""
     from scipy.spatial import cKDTree
 
     lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
@@ -226,10 +236,24 @@ def fill_candidates(system: System, P: np.ndarray, subset: np.ndarray, state: di
             d, j = tree.query((P[i] - lo) / scale, k=kk)
             d, j = np.atleast_1d(d), np.atleast_1d(j)
             order = sorted(zip(np.round(d, 12).tolist(), src[j].tolist(), strict=True))
-            for _, jj in order:
+            for jj in _limit_per_class([jj for _, jj in order], labels, per_class):
                 pos.append(p)
                 nb.append(int(jj))
     return _gather(state, pos, nb)
+
+
+def _limit_per_class(neighbours, labels, per_class: int):
+    """The neighbours (nearest first), keeping at most ``per_class`` of each label (all when
+    per_class is 0)."""
+    if not per_class:
+        return list(neighbours)
+    seen: collections.Counter = collections.Counter()
+    out = []
+    for j in neighbours:
+        if seen[labels[j]] < per_class:
+            seen[labels[j]] += 1
+            out.append(j)
+    return out
 
 
 def _gather(state: dict, pos, nb) -> dict:
@@ -244,15 +268,26 @@ def _gather(state: dict, pos, nb) -> dict:
     }
 
 
-def sweep_candidates(state: dict, nbrs: np.ndarray, rows: np.ndarray) -> dict:
-    """Candidates of sweep for samples ``rows``: neighbours that converged and changed."""
+def sweep_candidates(state: dict, nbrs: np.ndarray, rows: np.ndarray, labels=None,
+                     per_class: int = 0) -> dict:
+    """Candidates of a sweep for samples ``rows``: neighbours (nearest first) that converged and
+    changed, at most ``per_class`` of each label when per_class > 0."""
     pos, nb = [], []
     for p, i in enumerate(rows):
-        for j in nbrs[i]:
-            if state["changed"][j] and state["converged"][j]:
-                pos.append(p)
-                nb.append(int(j))
+        live = [int(j) for j in nbrs[i] if state["changed"][j] and state["converged"][j]]
+        for j in _limit_per_class(live, labels, per_class):
+            pos.append(p)
+            nb.append(j)
     return _gather(state, pos, nb)
+
+
+def state_labels(system: System, state: dict) -> np.ndarray:
+    """Expert label of every converged solution in ``state`` (-1 where none converged)."""
+    conv = np.asarray(state["converged"], bool)
+    labels = np.full(len(conv), -1, dtype=np.int64)
+    if conv.any():
+        labels[conv] = system.labels(state["z"][conv])
+    return labels
 
 
 def best_status(state: dict) -> np.ndarray:

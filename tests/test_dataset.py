@@ -188,6 +188,20 @@ def test_cold_subset_then_fill_is_deterministic_and_converges(tmp_path):
     assert info["cold_samples"] == 10 and info["best_from_fill"] > 0
 
 
+def test_per_class_limit_saves_solves_and_stays_optimal(tmp_path):
+    from optimal_control.solve import audit
+
+    kw = dict(split="validation", n=40, seed=3, shard_size=8, cold_fraction=0.25, workers=1,
+              progress=False)
+    one = generate("pendulum", tmp_path / "one", per_class=1, **kw)
+    every = generate("pendulum", tmp_path / "all", per_class=0, **kw)
+    assert one.manifest["generator"]["per_class"] == 1
+    assert "per_class" not in every.manifest["generator"]
+    assert one.manifest["counts"]["warm_solves"] < every.manifest["counts"]["warm_solves"]
+    assert one.converged.all()
+    assert audit(one, k=8)["fraction"] >= 0.95
+
+
 def test_two_generators_on_one_directory_is_an_error(tmp_path):
     import fcntl
 
