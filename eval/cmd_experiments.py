@@ -49,6 +49,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "120,009; validation n // 12)")
     p.add_argument("--workers", type=args_.positive_int,
                    help="processes/threads [the config's, 2]")
+    p.add_argument("--moe", type=Path, metavar="DIR",
+                   help="rl only: the vehicle MoE whose success is shown beside PPO's "
+                   "[runs/vehicle/models/moe-custom, from `trajmoe reproduce vehicle`, if there]")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_reproduce)
 
@@ -70,9 +73,13 @@ def cmd_reproduce(args) -> int:
     if args.workers is not None and args.workers < 1:
         raise TrajmoeError(f"--workers must be >= 1, got {args.workers}")
     out = args.out or Path("runs") / args.experiment
-    if args.experiment == "rl" and (args.n is not None or args.workers is not None):
-        raise TrajmoeError("--n and --workers do not apply to `reproduce rl` (its budgets are "
-                           "per region; see `trajmoe ppo train --help`)")
+    if args.experiment == "rl" and args.n is not None:
+        raise TrajmoeError("--n does not apply to `reproduce rl` (its budgets are per region; "
+                           "see `trajmoe ppo train --help`)")
+    if args.experiment != "rl" and args.moe is not None:
+        raise TrajmoeError("--moe applies to `reproduce rl` only")
+    if args.moe is not None and not (args.moe / "model.json").is_file():
+        raise TrajmoeError(f"--moe {args.moe}: no saved model there (no model.json)")
     args_.writable_dir(out, "--out")
     if args.experiment == "pendulum":
         if args.n is not None:
@@ -83,7 +90,14 @@ def cmd_reproduce(args) -> int:
     else:
         from eval.rl import reproduce_rl
 
-        reproduce_rl(out, quiet=args.quiet)
+        moe = args.moe
+        default = Path("runs") / "vehicle" / "models" / "moe-custom"
+        if moe is None and (default / "model.json").is_file():
+            moe = default
+        if moe is None and not args.quiet:
+            print(f"no vehicle MoE at {default} (run `trajmoe reproduce vehicle` or pass "
+                  "--moe DIR): the MoE column stays empty", flush=True)
+        reproduce_rl(out, quiet=args.quiet, moe_dir=moe, workers=args.workers or 2)
     return 0
 
 

@@ -555,12 +555,14 @@ def reproduce_rl(out_dir: str | os.PathLike, *, regions=REGION_ORDER,
                  seed: int = 0, n_envs: int | None = None, vec: str = "dummy",
                  progress: bool = True, moe_success: dict | None = None,
                  eval_n: dict | None = None, threads: int = 1, hyperparams: dict | None = None,
+                 moe_dir: str | os.PathLike | None = None, workers: int = 2,
                  quiet: bool = False, echo=print) -> dict:
     """Train (or resume) PPO on each region, evaluate, and write Fig. 4/5 as PNG + JSON.
 
     ``steps``: one budget for all regions, or per region (default ``BUDGETS``). ``moe_success``:
     ``{region: (successes, n)}`` from the MoE tracking rollouts (on ``region_states``), shown
-    beside PPO; left empty (null) otherwise, and fillable later with ``write_rl_report``.
+    beside PPO; else, with ``moe_dir`` (a saved vehicle MoE), computed by tracking its
+    trajectories from the same states (``moe_region_success``); left empty (null) otherwise.
     ``quiet`` turns the progress bars off (as ``progress=False``). Returns the results dict
     (also ``rl_results.json``).
     """
@@ -588,7 +590,62 @@ def reproduce_rl(out_dir: str | os.PathLike, *, regions=REGION_ORDER,
              f"(paper {PAPER_PPO[region][0]}/{PAPER_PPO[region][1]}); "
              f"train {rows[-1]['train_wall_time']:.0f} s")
     results = {"system": "vehicle", "seed": seed, "regions": rows}
+    if moe_success is None and moe_dir is not None:
+        moe_success = moe_region_success(moe_dir, out, regions=regions, eval_n=eval_n,
+                                         workers=workers, quiet=quiet)
+        results["moe_model"] = str(moe_dir)
     return write_rl_report(out, results, moe_success=moe_success, echo=echo)
+
+
+def moe_region_success(model_dir: str | os.PathLike, out_dir: str | os.PathLike, *,
+                       regions=REGION_ORDER, eval_n: dict | None = None, workers: int = 2,
+                       quiet: bool = False) -> dict[str, tuple[int, int]]:
+    """MoE success per region: the model's trajectories for each region's evaluation states
+    (``region_states``, the same as PPO's) tracked in MuJoCo by the vehicle experiment's
+    TVLQR tracker. Cached in ``out_dir/moe_success.json`` per model and tracker settings."""
+    from eval.experiment import ExperimentConfig
+    from moe import ModelFileError, load_model
+    from optimal_control.registry import get_system
+    from tracking import Tracker
+    from tracking.gym_env import region_states
+
+    try:
+        model = load_model(model_dir)
+    except ModelFileError as exc:
+        raise TrajmoeError(str(exc)) from None
+    cfg = ExperimentConfig.load("vehicle")
+    system = get_system(cfg.system)
+    if model.n_features_in_ != system.nx or model.n_outputs_ != system.trajectory_dim:
+        raise TrajmoeError(f"--moe {model_dir} is not a {system.name} model (it maps "
+                           f"{model.n_features_in_} -> {model.n_outputs_})")
+    tracker = Tracker(system, control_rate=cfg.control_rate, settle_time=cfg.settle_time)
+    weights = Path(model_dir) / "weights.bin"
+    key = {"model": str(Path(model_dir).resolve()), "tracker": tracker.settings(),
+           "weights_bytes": weights.stat().st_size if weights.exists() else None,
+           "weights_mtime": weights.stat().st_mtime if weights.exists() else None}
+    cache = Path(out_dir) / "moe_success.json"
+    done = {}
+    if cache.exists():
+        try:
+            saved = json.loads(cache.read_text(encoding="utf-8"))
+            if saved.get("key") == json.loads(json.dumps(key)):
+                done = saved.get("regions", {})
+        except (OSError, ValueError):
+            done = {}
+    for region in regions:
+        n = (eval_n or EVAL_N).get(region, 200)
+        if region in done and done[region]["n"] == n:
+            continue
+        states = region_states(system, region, n, seed=0)
+        t0 = time.perf_counter()
+        res = tracker.rollout_batch(states, model.predict(states), workers=workers)
+        done[region] = {"success": res.n_success, "n": n, "reasons": res.counts(),
+                        "wall_time": time.perf_counter() - t0}
+        if not quiet:
+            print(f"moe {region}: {res.n_success}/{n} success "
+                  f"({done[region]['wall_time']:.0f} s)", flush=True)
+        _write_json(cache, {"key": key, "regions": done})
+    return {r: (done[r]["success"], done[r]["n"]) for r in regions}
 
 
 def write_rl_report(out_dir: str | os.PathLike, results: dict | None = None, *,

@@ -192,3 +192,28 @@ def test_reproduce_rl_writes_figures(tmp_path):
     res = write_rl_report(tmp_path, moe_success={"small": (9, 10)}, echo=lines.append)
     assert res["regions"][0]["moe_success"] == 9
     assert "9/10" in lines[-1] and "200/200" in lines[-1]
+
+
+def test_reproduce_rl_fills_the_moe_column_from_a_saved_model(tmp_path):
+    from eval.rl import moe_region_success, reproduce_rl
+    from moe import MoE
+    from optimal_control.generate import generate
+
+    ds = generate("vehicle", tmp_path / "data", n=24, seed=0, jit=False, progress=False)
+    P, Z = ds.training_arrays()
+    model = MoE(2, clustering="kmeans", classifier_hidden=(8,), regressor_hidden=(8,),
+                max_epochs=3, random_state=0).fit(P, Z)
+    model.save(tmp_path / "moe")
+    res = reproduce_rl(tmp_path / "rl", regions=("small",), steps=1024, eval_n={"small": 4},
+                       progress=False, hyperparams=TINY, moe_dir=tmp_path / "moe",
+                       workers=1, quiet=True, echo=lambda s: None)
+    row = res["regions"][0]
+    assert row["moe_n"] == 4 and 0 <= row["moe_success"] <= 4
+    cache = tmp_path / "rl" / "moe_success.json"
+    saved = json.loads(cache.read_text())
+    assert saved["regions"]["small"]["n"] == 4
+    assert sum(saved["regions"]["small"]["reasons"].values()) == 4
+    mtime = cache.stat().st_mtime_ns
+    again = moe_region_success(tmp_path / "moe", tmp_path / "rl", regions=("small",),
+                               eval_n={"small": 4}, workers=1, quiet=True)
+    assert again == {"small": (row["moe_success"], 4)} and cache.stat().st_mtime_ns == mtime
