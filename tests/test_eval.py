@@ -61,6 +61,8 @@ def test_bad_inputs_are_one_line_exit_2(small_data, cli, tmp_path):
         (("train", "--data", tmp_path / "nothing", "--out", tmp_path / "m"), "nothing"),
         (("evaluate", "--model", tmp_path / "nomodel", "--data", root / "val"), "nomodel"),
         (("reproduce", "pendulum", "--n", "5"), "vehicle only"),
+        (("generate", "vehicle", "--out", tmp_path / "g", "--per-class", "-1"), "--per-class"),
+        (("reproduce", "rl", "--moe", tmp_path / "nomoe"), "no saved model"),
         (("view", tmp_path / "missing.rrd"), "missing.rrd"),
     ]:
         res = cli(*argv)
