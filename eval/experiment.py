@@ -98,15 +98,37 @@ def mse(pred: np.ndarray, target: np.ndarray) -> float:
 
 
 # -- stages ----------------------------------------------------------------------------------
-def build_model(spec: ModelSpec, system: System, seed: int):
+LABELINGS = ("expert", "expert+cusp")
+
+
+def custom_labels(spec: ModelSpec, train, mask: np.ndarray) -> np.ndarray | None:
+    """The labels a ``custom`` MoE trains on: the System's expert labels, or with
+    ``labels = "expert+cusp"`` each class split by whether v changes sign along the trajectory
+    (a second discontinuity inside the vehicle's classes). A split part with fewer than 2 samples
+    stays in its class; labels are renumbered 0..k-1 in order."""
+    if spec.model != "moe" or spec.params.get("clustering", "custom") != "custom":
+        return None
+    labels = np.asarray(train.labels[mask], dtype=np.int64)
+    kind = spec.params.get("labels", "expert")
+    if kind not in LABELINGS:
+        raise TrajmoeError(f"model {spec.id!r}: labels must be one of {LABELINGS}, got {kind!r}")
+    if kind == "expert+cusp":
+        split = labels * 2 + np.asarray(train.meta["cusp"][mask], dtype=np.int64)
+        counts = np.bincount(split, minlength=2 * (labels.max() + 1))
+        labels = np.where(counts[split] >= 2, split, labels * 2)
+    return np.unique(labels, return_inverse=True)[1].astype(np.int64)
+
+
+def build_model(spec: ModelSpec, system: System, seed: int, n_experts: int | None = None):
     from moe import SNN, MoE
 
     p = dict(spec.params)
+    p.pop("labels", None)
     if spec.model == "snn":
         return SNN(hidden=tuple(p.pop("hidden", (300,))), random_state=seed, **p)
     if spec.model == "moe":
         clustering = p.pop("clustering", "custom")
-        k = int(p.pop("k", system.n_experts))
+        k = int(p.pop("k", n_experts or system.n_experts))
         for key in ("classifier_hidden", "regressor_hidden"):
             if isinstance(p.get(key), list):
                 p[key] = tuple(p[key])
@@ -133,9 +155,10 @@ def fit_or_load(spec: ModelSpec, system: System, train, model_dir: Path, seed: i
             pass  # stale or broken: retrain below
     if cached_only:
         raise LookupError(spec.id)
-    model = build_model(spec, system, seed)
     mask = train.converged
-    labels = train.labels[mask] if spec.params.get("clustering", "custom") == "custom" else None
+    labels = custom_labels(spec, train, mask)
+    model = build_model(spec, system, seed,
+                        None if labels is None else int(labels.max()) + 1)
     t0 = time.perf_counter()
     if spec.model == "moe":
         model.fit(train.P[mask], train.Z[mask], labels=labels, progress=progress)

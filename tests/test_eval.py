@@ -182,3 +182,21 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
     again = reproduce_pendulum(out, config=str(cfg), quiet=True)
     assert again.rows == first.rows
     assert time.perf_counter() - t0 < first.seconds
+
+
+def test_expert_plus_cusp_labels_split_classes_and_keep_tiny_parts_whole():
+    from types import SimpleNamespace
+
+    from eval.experiment import ModelSpec, custom_labels
+
+    train = SimpleNamespace(labels=np.array([0, 0, 0, 1, 1, 1, 2, 2]),
+                            meta={"cusp": np.array([0, 1, 1, 0, 1, 0, 0, 0], bool)})
+    mask = np.ones(8, bool)
+    spec = ModelSpec("m", "moe", {"clustering": "custom", "labels": "expert+cusp"})
+    # class 0 splits (2 cusps), class 1's single cusp stays in it, class 2 has none
+    np.testing.assert_array_equal(custom_labels(spec, train, mask), [0, 1, 1, 2, 2, 2, 3, 3])
+    plain = ModelSpec("m", "moe", {"clustering": "custom"})
+    np.testing.assert_array_equal(custom_labels(plain, train, mask), train.labels)
+    assert custom_labels(ModelSpec("m", "moe", {"clustering": "kmeans"}), train, mask) is None
+    with pytest.raises(TrajmoeError, match="labels must be one of"):
+        custom_labels(ModelSpec("m", "moe", {"labels": "bogus"}), train, mask)
