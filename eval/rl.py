@@ -619,10 +619,10 @@ def moe_region_success(model_dir: str | os.PathLike, out_dir: str | os.PathLike,
         raise TrajmoeError(f"--moe {model_dir} is not a {system.name} model (it maps "
                            f"{model.n_features_in_} -> {model.n_outputs_})")
     tracker = Tracker(system, control_rate=cfg.control_rate, settle_time=cfg.settle_time)
-    weights = Path(model_dir) / "weights.bin"
-    key = {"model": str(Path(model_dir).resolve()), "tracker": tracker.settings(),
-           "weights_bytes": weights.stat().st_size if weights.exists() else None,
-           "weights_mtime": weights.stat().st_mtime if weights.exists() else None}
+    # the weights' checksum that model.json records (verified by load_model above)
+    document = json.loads((Path(model_dir) / "model.json").read_text(encoding="utf-8"))
+    key = {"model": str(Path(model_dir).resolve()), "weights_sha256": document["weights"]["sha256"],
+           "tracker": tracker.settings()}
     cache = Path(out_dir) / "moe_success.json"
     done = {}
     if cache.exists():

@@ -122,6 +122,21 @@ class NetworkEstimator(BaseEstimator, ABC):
         """Build the checked one-query closure behind ``predict_one``."""
         self._one = self._fast_predictor(checked=True)
 
+    def predict_one(self, p: Any) -> np.ndarray:
+        """Predict for one query ``p`` of shape ``(n_features,)``; returns ``(n_outputs,)``.
+
+        Equals ``predict(p[None])[0]`` up to floating-point rounding, at a fraction of its
+        cost (see :mod:`moe.fast`; about 3 us for the pendulum MoE). ``p`` is checked (shape,
+        finite; float64 arrays take the cheapest path). Calls are serialised by a lock; for
+        the last fraction of a microsecond, use :meth:`fast_predictor` (no checks).
+        """
+        try:
+            one = self._one
+        except AttributeError:
+            self._check_fitted("predict_one")
+            raise
+        return one(p)
+
     def fast_predictor(self) -> Predictor:
         """The fastest one-query path: a closure ``f(p) -> (n_outputs,)`` without any checks.
 

@@ -332,21 +332,6 @@ class MoE(RegressorMixin, NetworkEstimator):
         self._check_fitted("predict")
         return self._predict(check_query("MoE", P, self.n_features_in_))
 
-    def predict_one(self, p: Any) -> np.ndarray:
-        """Predict for one query ``p`` of shape ``(n_features,)``; returns ``(n_outputs,)``.
-
-        Equals ``predict(p[None])[0]`` up to floating-point rounding, at a fraction of its
-        cost (see :mod:`moe.fast`; about 3 us for the pendulum MoE). ``p`` is checked (shape,
-        finite; float64 arrays take the cheapest path). Calls are serialised by a lock; for
-        the last fraction of a microsecond, use :meth:`fast_predictor` (no checks).
-        """
-        try:
-            one = self._one
-        except AttributeError:
-            self._check_fitted("predict_one")
-            raise
-        return one(p)
-
     def predict_expert(self, P: Any) -> np.ndarray:
         """Index of the expert the classifier picks for each query, shape ``(n_queries,)``."""
         self._check_fitted("predict_expert")

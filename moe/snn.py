@@ -112,20 +112,6 @@ class SNN(RegressorMixin, NetworkEstimator):
         self._check_fitted("predict")
         return self._frozen(check_query("SNN", P, self.n_features_in_))
 
-    def predict_one(self, p: Any) -> np.ndarray:
-        """Predict for one query ``p`` of shape ``(n_features,)``; returns ``(n_outputs,)``.
-
-        Equals ``predict(p[None])[0]`` up to floating-point rounding, at a fraction of its
-        cost (see :mod:`moe.fast`). ``p`` is checked (shape, finite); calls are serialised by a
-        lock; :meth:`fast_predictor` skips both.
-        """
-        try:
-            one = self._one
-        except AttributeError:
-            self._check_fitted("predict_one")
-            raise
-        return one(p)
-
     def _networks(self) -> dict[str, ScaledMLP]:
         return {"network": self.network_}
 

@@ -301,6 +301,8 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
     todo = [s for s, rows in enumerate(shards) if not _shard_ok(_shard_path(pdir, s), rows)]
     done_rows = sum(len(shards[s]) for s in range(len(shards)) if s not in set(todo))
     kind = plan.kind(phase)
+    # expert labels of the previous phase's solutions, for the per-class candidate limit
+    labels = solve.state_labels(system, prev) if plan.per_class and kind != "cold" else None
     if kind == "cold":
         def tasks():
             for s in todo:
@@ -311,8 +313,6 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
         desc = "cold starts" if not plan.partial else (
             f"cold starts ({int(plan.subset.sum())} samples)")
     elif kind == "fill":
-        labels = solve.state_labels(system, prev) if plan.per_class else None
-
         def tasks():
             for s in todo:
                 rows = shards[s]
@@ -326,7 +326,6 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
         desc = "fill from cold neighbours"
     else:
         nbrs = solve.neighbour_graph(system, P, k)
-        labels = solve.state_labels(system, prev) if plan.per_class else None
 
         def tasks():
             for s in todo:
