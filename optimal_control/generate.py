@@ -299,8 +299,10 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
                plan):
     os.makedirs(pdir, exist_ok=True)
     todo = [s for s, rows in enumerate(shards) if not _shard_ok(_shard_path(pdir, s), rows)]
-    done_rows = sum(len(shards[s]) for s in range(len(shards)) if s not in set(todo))
     kind = plan.kind(phase)
+    # the bar counts the samples this phase solves: in a cold phase only the subset
+    counted = plan.subset if kind == "cold" else np.ones(len(P), dtype=bool)
+    done_rows = sum(int(counted[shards[s]].sum()) for s in set(range(len(shards))) - set(todo))
     # expert labels of the previous phase's solutions, for the per-class candidate limit
     labels = solve.state_labels(system, prev) if plan.per_class and kind != "cold" else None
     if kind == "cold":
@@ -309,9 +311,8 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
                 rows = shards[s]
                 yield {"phase": 0, "kind": "cold", "spec": spec, "library": library,
                        "indices": rows, "P": P[rows], "solve_mask": plan.subset[rows]}
-        total = len(P)
         desc = "cold starts" if not plan.partial else (
-            f"cold starts ({int(plan.subset.sum())} samples)")
+            f"cold starts (a subset of {len(P)})")
     elif kind == "fill":
         def tasks():
             for s in todo:
@@ -322,7 +323,6 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
                        "fill_mask": ~plan.subset[rows],
                        "candidates": solve.fill_candidates(system, P, plan.subset, prev, rows,
                                                            plan.fill_k, labels, plan.per_class)}
-        total = len(P)
         desc = "fill from cold neighbours"
     else:
         nbrs = solve.neighbour_graph(system, P, k)
@@ -334,9 +334,8 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
                        "P": P[rows], "state": {key: prev[key][rows] for key in STATE_KEYS},
                        "candidates": solve.sweep_candidates(prev, nbrs, rows, labels,
                                                             plan.per_class)}
-        total = len(P)
         desc = f"sweep {phase - (1 if plan.partial else 0)}"
-    bar = _Progress(progress, total, desc, initial=done_rows)
+    bar = _Progress(progress, int(counted.sum()), desc, initial=done_rows)
     failed = improved = solves = 0
     t0 = time.time()
     for res in be.imap_unordered(solve.run_task, tasks()):
@@ -354,7 +353,7 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
             solves += int(res["n_warm"].sum() - prev["n_warm"][res["index"]].sum())
         else:
             solves += int((res["start_status"] != solve.NOT_TRIED).sum())
-        bar.update(len(res["index"]), failed=failed,
+        bar.update(int(counted[res["index"]].sum()), failed=failed,
                    **({"improved": improved} if kind == "sweep" else {}))
     bar.close()
     # counts over the whole phase (also the shards done in an earlier session)
