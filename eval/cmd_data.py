@@ -112,6 +112,9 @@ def format_info(i: dict) -> str:
     lines.append("  classes    " + "  ".join(
         f"{k}: {c} ({100 * s:.1f}%)" for k, (c, s) in
         enumerate(zip(i["class_counts"], i["class_shares"], strict=True))))
+    if i.get("relabelled"):
+        lines.append(f"  labels     {i['relabelled']} differ from those stored at generation "
+                     "(the system's expert_labels changed since); the current ones are used")
     lines.append(f"  tf         {i['tf_mean']:.3f} ± {i['tf_std']:.3f} s "
                  f"(min {i['tf_min']:.3f}, max {i['tf_max']:.3f}); mean cost {i['cost_mean']:.4f}")
     sw = ", ".join(f"{s.get('sweep', s['phase'])}: {s['improved']} improved"

@@ -9,6 +9,7 @@ rollout results are stored per model.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -144,19 +145,20 @@ def fit_or_load(spec: ModelSpec, system: System, train, model_dir: Path, seed: i
     from moe import SNN, ModelFileError, MoE
 
     cls = SNN if spec.model == "snn" else MoE
+    mask = train.converged
+    labels = custom_labels(spec, train, mask)
+    key = _spec_key(spec, seed, labels)
     stale = model_dir.exists()
     if stale and not overwrite:
         try:
             model = cls.load(model_dir)
             if (model.metadata_.get("dataset") == train.manifest_hash
-                    and model.metadata_.get("spec") == _spec_key(spec, seed)):
+                    and model.metadata_.get("spec") == key):
                 return model, 0.0
         except ModelFileError:
             pass  # stale or broken: retrain below
     if cached_only:
         raise LookupError(spec.id)
-    mask = train.converged
-    labels = custom_labels(spec, train, mask)
     model = build_model(spec, system, seed,
                         None if labels is None else int(labels.max()) + 1)
     t0 = time.perf_counter()
@@ -167,7 +169,7 @@ def fit_or_load(spec: ModelSpec, system: System, train, model_dir: Path, seed: i
     seconds = time.perf_counter() - t0
     model.save(model_dir, overwrite=stale, metadata={
         "dataset": train.manifest_hash, "dataset_dir": str(train.directory), "model_id": spec.id,
-        "spec": _spec_key(spec, seed), "system": system.name, "fit_seconds": seconds})
+        "spec": key, "system": system.name, "fit_seconds": seconds})
     return model, seconds
 
 
@@ -215,10 +217,15 @@ def fit_all(cfg: ExperimentConfig, system: System, train, models_dir: Path, *,
     bar.close()
 
 
-def _spec_key(spec: ModelSpec, seed: int) -> dict:
+def _spec_key(spec: ModelSpec, seed: int, labels: np.ndarray | None) -> dict:
+    """What a cached model must have been trained with: kind, parameters, seed and, for a custom
+    MoE, the labels (a system may redefine its classes under an unchanged dataset)."""
     params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in spec.params.items()
               if k != "verbose"}
-    return {"model": spec.model, "params": params, "seed": seed}
+    key = {"model": spec.model, "params": params, "seed": seed}
+    if labels is not None:
+        key["labels_sha256"] = hashlib.sha256(np.ascontiguousarray(labels).tobytes()).hexdigest()
+    return key
 
 
 def json_dump_atomic(obj, path: Path) -> None:

@@ -5,7 +5,9 @@ A dataset directory holds
 - ``shard-XXXXX.parquet``: one row per sample (consecutive stable indices): ``index``, ``p``
   (the parameters, i.e. the initial state), ``z`` (the trajectory vector, paper layout; NaN when
   no solve converged), ``cost``, ``tf``, ``goal``, ``label`` (the system's expert label; -1 when
-  failed), ``direction``, ``cusp``, ``status``, ``converged``, where the best solution came from
+  failed; on load recomputed from ``z`` with the system's current ``expert_labels``, so a dataset
+  made before a system redefined its classes trains on the new ones), ``direction``, ``cusp``,
+  ``status``, ``converged``, where the best solution came from
   (``start``: the cold start index or -1; ``source_phase``: 0 cold, then the phase (manifest
   ``phases``) whose warm solve found it; ``source_neighbour``: the sample whose solution it was
   warm-started from, or -1), warm re-solve counts and, for every cold
@@ -132,7 +134,9 @@ class Dataset:
     ``cost``, ``tf``, ``goal``, ``label``, ``direction``, ``cusp``, ``status``, ``start``,
     ``source_phase``, ``source_neighbour``, ``n_warm``, ``warm_failed``, ``start_status``
     (n, n_starts), ``start_iterations``, ``start_cost``, ``start_time``, ``warm_time``), the
-    ``system``, the ``manifest`` dict and ``manifest_hash`` (identifies the content)."""
+    ``system``, the ``manifest`` dict and ``manifest_hash`` (identifies the content).
+    ``relabelled``: how many stored labels differ from the system's current ``expert_labels``
+    (``meta["label"]`` holds the current ones)."""
 
     directory: str
     P: np.ndarray
@@ -142,6 +146,7 @@ class Dataset:
     system: Any
     manifest: dict
     manifest_hash: str
+    relabelled: int = 0
     _extra: dict = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
@@ -279,7 +284,13 @@ def load_dataset(directory: str, *, verify: bool = True, system=None) -> Dataset
         raise DatasetError(f"dataset {directory!r}: array widths ({P.shape[1]}, {Z.shape[1]}) do "
                            f"not match system {system.name!r} ({system.nx}, "
                            f"{system.trajectory_dim})")
-    return Dataset(directory, P, Z, converged, cols, system, manifest, content_hash(manifest))
+    labels = np.full(len(P), -1, dtype=np.int64)
+    if converged.any():
+        labels[converged] = system.labels(Z[converged])
+    relabelled = int((labels != cols["label"]).sum())
+    cols["label"] = labels
+    return Dataset(directory, P, Z, converged, cols, system, manifest, content_hash(manifest),
+                   relabelled)
 
 
 def summarize(ds: Dataset) -> dict:
@@ -313,6 +324,7 @@ def summarize(ds: Dataset) -> dict:
         "failures_by_status": failures,
         "class_counts": [int(c) for c in counts],
         "class_shares": [float(c / max(1, conv.sum())) for c in counts],
+        "relabelled": ds.relabelled,
         "tf_mean": float(tf.mean()) if len(tf) else float("nan"),
         "tf_std": float(tf.std()) if len(tf) else float("nan"),
         "tf_min": float(tf.min()) if len(tf) else float("nan"),

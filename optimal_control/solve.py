@@ -304,14 +304,15 @@ def best_status(state: dict) -> np.ndarray:
 
 
 def direction_and_cusp(system: System, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Forward (+1) / backward (-1) by the sign of the integral of v (0 when the system has no
-    state named 'v'), and whether v changes sign along the trajectory (a cusp)."""
+    """Forward (+1) / backward (-1) by the sign of v at the last knot before the end (how the
+    trajectory arrives; 0 when the system has no state named 'v'), and whether v changes sign
+    along the trajectory (a cusp)."""
     n = len(Z)
     if "v" not in system.state_names:
         return np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
     X, _, _ = system.unpack(np.nan_to_num(Z))
     v = X[:, :, system.state_names.index("v")]
-    direction = np.where(v.sum(axis=1) >= 0, 1, -1).astype(np.int64)
+    direction = np.where(v[:, -2] >= 0, 1, -1).astype(np.int64)
     vs = np.where(np.abs(v) > 1e-3, np.sign(v), 0.0)
     cusp = np.zeros(n, dtype=bool)
     for i in range(n):

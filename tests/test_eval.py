@@ -200,3 +200,28 @@ def test_expert_plus_cusp_labels_split_classes_and_keep_tiny_parts_whole():
     assert custom_labels(ModelSpec("m", "moe", {"clustering": "kmeans"}), train, mask) is None
     with pytest.raises(TrajmoeError, match="labels must be one of"):
         custom_labels(ModelSpec("m", "moe", {"labels": "bogus"}), train, mask)
+
+
+def test_redefined_expert_labels_relabel_on_load_and_retrain_the_custom_moe(small_data, tmp_path):
+    """A system that changes its classes under an unchanged dataset: the loaded labels follow
+    the system, `dataset info` says how many changed, and a cached custom MoE is retrained."""
+    import dataclasses
+
+    from eval.experiment import ModelSpec, fit_or_load
+    from optimal_control.dataset import load_dataset
+
+    root, train, _ = small_data
+    spec = ModelSpec("m", "moe", {"clustering": "custom", "max_epochs": 3})
+    first, seconds = fit_or_load(spec, train.system, train, tmp_path / "m", 0)
+    assert seconds > 0 and fit_or_load(spec, train.system, train, tmp_path / "m", 0)[1] == 0.0
+
+    def one_class(system, Z):  # everything in class 0
+        return np.zeros(len(np.atleast_2d(Z)), dtype=np.int64)
+
+    merged = dataclasses.replace(train.system, expert_labels=one_class)
+    again = load_dataset(root / "train", system=merged)
+    conv = again.converged
+    assert again.relabelled == int((train.labels[conv] != 0).sum()) > 0
+    assert (again.labels[conv] == 0).all() and again.info()["relabelled"] == again.relabelled
+    model, seconds = fit_or_load(spec, merged, again, tmp_path / "m", 0)
+    assert seconds > 0 and (model.labels_ == 0).all()  # retrained on the new labels

@@ -98,6 +98,20 @@ def test_expert_labels_recover_the_goal():
     np.testing.assert_array_equal(p.labels(Z), [0, 1, 2])
 
 
+def test_vehicle_direction_is_how_the_trajectory_arrives():
+    """A trajectory that runs forward, then reverses into the goal, is a backward one, though
+    the integral of its v is positive (the classes must not split at a cusp)."""
+    veh = get_system("vehicle")
+    X = np.zeros((4, 25, 4))
+    X[:, -1, 2] = [0.0, 0.0, 2 * np.pi, -2 * np.pi]
+    X[:, :-1, 3] = 2.0
+    X[1, 20:-1, 3] = -0.5  # a cusp: forward most of the way, backward on arrival
+    X[3, :-1, 3] = -2.0
+    Z = veh.pack(X, np.zeros((4, 24, 2)), np.ones(4))
+    assert X[1, :, 3].sum() > 0
+    np.testing.assert_array_equal(veh.labels(Z), [2, 3, 4, 1])
+
+
 def test_success_wraps_any_upright():
     p = get_system("pendulum")
     _, ok = p.succeeded(np.array([[np.pi, 0.0], [3 * np.pi, 0.0], [-np.pi + 0.05, 0.0],

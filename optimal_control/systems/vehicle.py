@@ -2,7 +2,10 @@
 
 theta is measured from +y. J = tf + int (u_theta^2 + u_v^2) dt, |u_theta| <= 1, |u_v| <= 5,
 |v| <= 5, final state x = y = v = 0 with heading -2pi, 0 or 2pi. Each heading is reached driving
-forward or backward: six homotopy classes, six experts.
+forward or backward: six homotopy classes, six experts. Forward or backward is the direction of
+the final approach (the sign of v on the last interval), not the sign of the integral of v: a
+trajectory that first runs one way and then reverses (a cusp) belongs with those arriving the
+way it arrives, and the integral's sign splits such families where no solution jumps.
 
 MuJoCo (models_xml/vehicle.xml): drive force along the body, a yaw-rate servo for curvature
 steering, and a stiff implicit lateral damper for no side slip. The damper's implicit step
@@ -81,10 +84,12 @@ def success_error(final_states):
 
 
 def expert_labels(system: System, Z):
-    """2 * goal + direction: goal = final heading (-2pi, 0, 2pi), direction = sign of int v."""
+    """2 * goal + direction: goal = final heading (-2pi, 0, 2pi); direction = 1 when v < 0 at
+    the last knot before the goal (arriving backward). |v| there is >= 0.047 on all 120,009
+    training solutions, so the sign is never a rounding question."""
     X, _, _ = system.unpack(Z)
     heading = np.argmin(np.abs(X[:, -1, 2][:, None] - np.asarray(GOAL_HEADINGS)[None]), axis=1)
-    backward = (X[:, :, 3].sum(axis=1) < 0).astype(np.int64)
+    backward = (X[:, -2, 3] < 0).astype(np.int64)
     return 2 * heading + backward
 
 
