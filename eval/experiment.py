@@ -33,6 +33,7 @@ class ModelSpec:
     model: str  # "snn" | "moe"
     params: dict[str, Any]
     paper: dict[str, Any] = field(default_factory=dict)
+    authors_code: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -69,8 +70,9 @@ class ExperimentConfig:
             kind = m.pop("model")
             mid = m.pop("id")
             paper = m.pop("paper", {})
+            authors_code = m.pop("authors_code", {})
             params = {**defaults.get(kind, {}), **m}
-            models.append(ModelSpec(mid, kind, params, paper))
+            models.append(ModelSpec(mid, kind, params, paper, authors_code))
         cfg = cls(
             system=raw["system"],
             seed=int(raw.get("seed", 0)),
@@ -314,7 +316,8 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     n_val = len(val)
     conv = val.converged
     tracker = Tracker(system, control_rate=cfg.control_rate, settle_time=cfg.settle_time)
-    track_key = {"tracker": tracker.settings(), "validation": val.manifest_hash}
+    track_key = {"tracker": tracker.settings(), "validation": val.manifest_hash,
+                 "success_tolerance": system.success_tolerance}
 
     def rollouts(name: str, X0, Z, key):
         bar = tqdm(total=len(X0), desc=f"rollouts {name}", unit="rollout", disable=quiet,

@@ -185,6 +185,7 @@ def build_predictor(
     networks: Sequence[FrozenMLP],
     *,
     gate: FrozenMLP | None = None,
+    blend: float | None = None,
     checked: bool,
     double: bool | None = None,
 ) -> Predictor:
@@ -194,6 +195,8 @@ def build_predictor(
         networks: The regressors (one for an SNN).
         gate: The classifier of a MoE: its argmax logit picks the regressor. ``None``: a
             single network.
+        blend: With a gate, the softmax temperature T of a blended prediction
+            ``sum_e softmax(logits / T)_e f_e(p)`` instead of the argmax expert's output.
         checked: Validate ``p`` (any array-like of shape ``(n_features,)``, finite) and
             serialise calls with a lock. Unchecked, ``p`` must be a finite float64 NumPy array
             of shape ``(n_features,)`` (else the result is undefined or NumPy raises), and the
@@ -241,29 +244,58 @@ def build_predictor(
         deep = bool(g_steps) or any(e_steps for e_steps, _, _ in experts)
         shallow = [(e_dot, e_right) for _, e_dot, e_right in experts]
 
-        def forward(p: np.ndarray) -> np.ndarray:
-            xv[...] = p
-            x_dot(w1, pre)
-            if single:
-                multiply(pre, slope, out=pre_b)
-            maximum(pre_a, pre_b, out=act)
-            if deep:
+        if blend is None:
+            def forward(p: np.ndarray) -> np.ndarray:
+                xv[...] = p
+                x_dot(w1, pre)
+                if single:
+                    multiply(pre, slope, out=pre_b)
+                maximum(pre_a, pre_b, out=act)
+                if deep:
+                    for s_dot, s_right, s_pre, s_a, s_b, s_act, s_single in g_steps:
+                        s_dot(s_right, s_pre)
+                        if s_single:
+                            multiply(s_pre, slope, out=s_b)
+                        maximum(s_a, s_b, out=s_act)
+                    g_dot(g_right, logits)
+                    e_steps, e_dot, e_right = experts[argmax()]
+                    for s_dot, s_right, s_pre, s_a, s_b, s_act, s_single in e_steps:
+                        s_dot(s_right, s_pre)
+                        if s_single:
+                            multiply(s_pre, slope, out=s_b)
+                        maximum(s_a, s_b, out=s_act)
+                    return e_dot(e_right)
+                g_dot(g_right, logits)
+                e_dot, e_right = shallow[argmax()]
+                return e_dot(e_right)
+
+        else:
+            exp, temperature = np.exp, float(blend)
+
+            def forward(p: np.ndarray) -> np.ndarray:
+                xv[...] = p
+                x_dot(w1, pre)
+                if single:
+                    multiply(pre, slope, out=pre_b)
+                maximum(pre_a, pre_b, out=act)
                 for s_dot, s_right, s_pre, s_a, s_b, s_act, s_single in g_steps:
                     s_dot(s_right, s_pre)
                     if s_single:
                         multiply(s_pre, slope, out=s_b)
                     maximum(s_a, s_b, out=s_act)
                 g_dot(g_right, logits)
-                e_steps, e_dot, e_right = experts[argmax()]
-                for s_dot, s_right, s_pre, s_a, s_b, s_act, s_single in e_steps:
-                    s_dot(s_right, s_pre)
-                    if s_single:
-                        multiply(s_pre, slope, out=s_b)
-                    maximum(s_a, s_b, out=s_act)
-                return e_dot(e_right)
-            g_dot(g_right, logits)
-            e_dot, e_right = shallow[argmax()]
-            return e_dot(e_right)
+                weights = exp((logits - logits.max()) / temperature)
+                weights /= weights.sum()
+                out = None
+                for weight, (e_steps, e_dot, e_right) in zip(weights, experts, strict=True):
+                    for s_dot, s_right, s_pre, s_a, s_b, s_act, s_single in e_steps:
+                        s_dot(s_right, s_pre)
+                        if s_single:
+                            multiply(s_pre, slope, out=s_b)
+                        maximum(s_a, s_b, out=s_act)
+                    y = e_dot(e_right) * weight
+                    out = y if out is None else out + y
+                return out
 
     if not checked:
         return forward

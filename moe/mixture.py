@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Sequence
 from typing import Any
@@ -30,28 +31,42 @@ from moe.validation import (
 
 CLUSTERINGS = ("custom", "kmeans", "pca-kmeans", "random")
 RETRAINS = ("none", "argmax", "softmax")
+PREDICTIONS = ("auto", "argmax", "blend")
 
-#: Narrowest hidden layer of a ``"scaled:H"`` regressor (authors' rule).
+#: Narrowest hidden layer of a ``"scaled:H"`` / ``"scaled2:W"`` regressor (authors' rule).
 MIN_SCALED_WIDTH = 20
-_SCALED = re.compile(r"scaled:([1-9][0-9]*)")
+_SCALED = re.compile(r"(scaled2?):([1-9][0-9]*)")
 
 
-def regressor_widths(spec: tuple[int, ...] | str, shares: Sequence[float]) -> list[tuple[int, ...]]:
+def regressor_widths(
+    spec: tuple[int, ...] | str, shares: Sequence[float], n_in: int = 0, n_out: int = 0
+) -> list[tuple[int, ...]]:
     """Hidden widths of each regressor.
 
     Args:
-        spec: A tuple of widths used by every regressor, or ``"scaled:H"``: one hidden layer of
-            ``max(int(share * H), 20)`` units, ``share`` being the expert's fraction of the
-            training samples (the authors' rule for the vehicle; e.g. ``"scaled:600"`` gives
-            100 units to an expert holding a sixth of the data).
+        spec: A tuple of widths used by every regressor, or a rule of the authors' code
+            (``gen_archi_fun``), ``share`` being the expert's fraction of the training samples:
+            ``"scaled:H"``, one hidden layer of ``max(int(share * H), 20)`` units (their
+            pendulum rule with H = 300; ``"scaled:600"`` gives 100 units to an expert holding a
+            sixth of the data); ``"scaled2:W"``, two equal hidden layers of n units with
+            ``n**2 + (n_in + n_out) * n = int(share * W)`` weights, at least 20 (their vehicle
+            rule: W = 70600, the weights of a (4, 200, 200, 149) network).
         shares: Fraction of the samples in each expert's cluster.
+        n_in, n_out: Input and output dimensions (used by ``"scaled2:W"``).
 
     Returns:
         One tuple of hidden widths per expert.
     """
     if isinstance(spec, str):
-        H = int(_SCALED.fullmatch(spec).group(1))
-        return [(max(int(share * H), MIN_SCALED_WIDTH),) for share in shares]
+        rule, size = _SCALED.fullmatch(spec).groups()
+        if rule == "scaled":
+            return [(max(int(share * int(size)), MIN_SCALED_WIDTH),) for share in shares]
+        widths = []
+        for share in shares:
+            b, c = n_in + n_out, int(share * int(size))
+            n = max(int((-b + math.sqrt(b * b + 4 * c)) / 2), MIN_SCALED_WIDTH)
+            widths.append((n, n))
+        return widths
     return [tuple(spec)] * len(shares)
 
 
@@ -72,17 +87,23 @@ class MoE(RegressorMixin, NetworkEstimator):
 
     ``clustering="random"`` instead trains gate and experts coupled from random initialisation
     through the softmax blend (temperature ``eps``); its experts share the global scalers.
-    Prediction always takes the argmax expert's output. The held-out split is stratified by
-    cluster so every expert keeps samples to stop early with. Defaults: see :mod:`moe.base`.
+    Prediction takes the argmax expert's output, except for ``"random"``, which predicts with
+    the blend it was trained on (as the authors' code does; ``prediction`` overrides). The
+    held-out split is stratified by cluster so every expert keeps samples to stop early with.
+    Defaults: see :mod:`moe.base`.
 
     Args:
         n_experts: Number of experts r (clusters).
         clustering: ``"custom"``, ``"kmeans"``, ``"pca-kmeans"`` or ``"random"``.
         classifier_hidden: Hidden widths of the classifier, e.g. ``(50,)`` or ``(500,)``.
         regressor_hidden: Hidden widths of every regressor, e.g. ``(20,)``; or ``"scaled:H"``
-            (see :func:`regressor_widths`; equal shares for ``"random"``).
+            / ``"scaled2:W"`` (see :func:`regressor_widths`; equal shares for ``"random"``).
         retrain: ``"none"``, ``"argmax"`` or ``"softmax"`` (not with ``"random"``).
         eps: Softmax temperature of ``retrain="softmax"`` and ``clustering="random"``.
+        prediction: ``"argmax"`` (the chosen expert's output), ``"blend"`` (the
+            ``softmax(logits / T)``-weighted sum of all experts, T as in
+            :meth:`predict_proba`) or ``"auto"``: ``"blend"`` for ``"random"``, else
+            ``"argmax"``.
         max_epochs: Epoch budget of every stage.
         batch_size: Minibatch size, or ``"auto"`` (about 32 batches per epoch, in [32, 1024]).
         lr: Adam learning rate.
@@ -115,10 +136,11 @@ class MoE(RegressorMixin, NetworkEstimator):
         "classifier_hidden": WIDTHS,
         "regressor_hidden": Constraint(
             lambda v: is_widths(v) or (isinstance(v, str) and _SCALED.fullmatch(v) is not None),
-            "a tuple of positive ints or 'scaled:H' with an int H >= 1",
+            "a tuple of positive ints, or 'scaled:H' / 'scaled2:W' with an int >= 1",
         ),
         "retrain": one_of(RETRAINS),
         "eps": positive_real(),
+        "prediction": one_of(PREDICTIONS),
     }
     _json_attributes = (
         "n_features_in_",
@@ -138,6 +160,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         regressor_hidden: tuple[int, ...] | str = (20,),
         retrain: str = "none",
         eps: float = 1.0,
+        prediction: str = "auto",
         max_epochs: int = 1000,
         batch_size: int | str = "auto",
         lr: float = 1e-3,
@@ -154,6 +177,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         self.regressor_hidden = regressor_hidden
         self.retrain = retrain
         self.eps = eps
+        self.prediction = prediction
         self.max_epochs = max_epochs
         self.batch_size = batch_size
         self.lr = lr
@@ -258,7 +282,8 @@ class MoE(RegressorMixin, NetworkEstimator):
         )
         shares = np.bincount(self.labels_, minlength=k) / len(P)
         self.regressors_ = []
-        for e, hidden in enumerate(regressor_widths(self.regressor_hidden, shares)):
+        widths = regressor_widths(self.regressor_hidden, shares, P.shape[1], Z.shape[1])
+        for e, hidden in enumerate(widths):
             rows = self.labels_ == e
             stage = f"regressor {e + 1}/{k}"
             module, self.history_[stage] = trainer.regressor(
@@ -297,7 +322,7 @@ class MoE(RegressorMixin, NetworkEstimator):
             gate = ScaledMLP((d, *self.classifier_hidden, k), in_scaler, None)
             experts = [
                 ScaledMLP((d, *hidden, m), in_scaler, out_scaler)
-                for hidden in regressor_widths(self.regressor_hidden, [1 / k] * k)
+                for hidden in regressor_widths(self.regressor_hidden, [1 / k] * k, d, m)
             ]
             return Mixture(gate, experts, out_scaler, eps=self.eps)
 
@@ -310,10 +335,28 @@ class MoE(RegressorMixin, NetworkEstimator):
         self._frozen_gate = FrozenMLP(self.classifier_)
         self._frozen_experts = [FrozenMLP(module) for module in self.regressors_]
 
+    def _blends(self) -> bool:
+        """Whether ``predict`` blends the experts (see ``prediction``)."""
+        if self.prediction == "auto":
+            return self.clustering == "random"
+        return self.prediction == "blend"
+
+    def _temperature(self) -> float:
+        """The gate's softmax temperature: ``eps`` where it was trained through the blend."""
+        return self.eps if self.clustering == "random" or self.retrain == "softmax" else 1.0
+
     def _fast_predictor(self, checked: bool) -> Predictor:
-        return build_predictor(self._frozen_experts, gate=self._frozen_gate, checked=checked)
+        return build_predictor(
+            self._frozen_experts,
+            gate=self._frozen_gate,
+            blend=self._temperature() if self._blends() else None,
+            checked=checked,
+        )
 
     def _predict(self, P: np.ndarray) -> np.ndarray:
+        if self._blends():
+            weights = self._proba(P)
+            return sum(weights[:, [e]] * f(P) for e, f in enumerate(self._frozen_experts))
         expert = self._frozen_gate(P).argmax(axis=1)
         if len(P) == 1:
             return self._frozen_experts[expert[0]](P)
@@ -324,7 +367,8 @@ class MoE(RegressorMixin, NetworkEstimator):
         return out
 
     def predict(self, P: Any) -> np.ndarray:
-        """Predict with the argmax expert for ``P`` of shape ``(n_queries, n_features)``.
+        """Predict for ``P`` of shape ``(n_queries, n_features)``: the argmax expert's output,
+        or the gate-weighted blend of all experts (see ``prediction``).
 
         Returns:
             Array of shape ``(n_queries, n_outputs)``, float64.
@@ -344,9 +388,10 @@ class MoE(RegressorMixin, NetworkEstimator):
         ``retrain="softmax"``) and 1 otherwise.
         """
         self._check_fitted("predict_proba")
-        logits = self._frozen_gate(check_query("MoE", P, self.n_features_in_))
-        if self.clustering == "random" or self.retrain == "softmax":
-            logits = logits / self.eps
+        return self._proba(check_query("MoE", P, self.n_features_in_))
+
+    def _proba(self, P: np.ndarray) -> np.ndarray:
+        logits = self._frozen_gate(P) / self._temperature()
         weights = np.exp(logits - logits.max(axis=1, keepdims=True))
         return weights / weights.sum(axis=1, keepdims=True)
 

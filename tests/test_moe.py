@@ -157,6 +157,29 @@ def test_scaled_regressor_widths_follow_the_authors_rule(data):
     assert [r.sizes[1] for r in model.regressors_] == [max(int(s * 100), 20) for s in shares]
 
 
+def test_two_layer_regressor_widths_follow_the_authors_vehicle_rule():
+    # n**2 + (4 + 149) n = share * 70600: all the data gives the reference (200, 200) network
+    widths = moe.regressor_widths("scaled2:70600", [1.0, 1 / 6, 0.001], 4, 149)
+    assert widths == [(200, 200), (56, 56), (20, 20)]
+
+
+def test_the_coupled_moe_predicts_with_the_blend_it_was_trained_on(data):
+    P, _, _ = data
+    blended = fit_path("random", "none", data)
+    with torch.inference_mode():
+        x = torch.as_tensor(P, dtype=torch.float32)
+        weights = torch.softmax(blended.classifier_(x) / blended.eps, 1).numpy()
+        outputs = torch.stack([r(x) for r in blended.regressors_], 1).numpy()
+    np.testing.assert_allclose(blended.predict(P), (weights[..., None] * outputs).sum(1),
+                               atol=1e-4)
+    argmax = clone(blended).set_params(prediction="argmax").fit(P, data[1])
+    expert = argmax.predict_expert(P)
+    np.testing.assert_allclose(argmax.predict(P), outputs[np.arange(len(P)), expert], atol=1e-4)
+    custom = fit_path("custom", "none", data)
+    soft = clone(custom).set_params(prediction="blend").fit(P, data[1], data[2])
+    assert not np.allclose(soft.predict(P), custom.predict(P))  # same nets, other prediction
+
+
 def test_progress_reports_every_epoch_and_fit_leaves_torch_state_alone(data):
     P, Z, labels = data
     reports: list[EpochReport] = []
@@ -213,6 +236,8 @@ def test_fast_path_agrees_with_predict_for_every_clustering(data, clustering, re
         MoE(2, classifier_hidden=(), regressor_hidden=(), random_state=1, **FAST),
         MoE(3, classifier_hidden=(600,), regressor_hidden=(300,), random_state=1, **FAST),
         MoE(1, random_state=1, **FAST),
+        MoE(3, classifier_hidden=(6, 5), regressor_hidden=(7, 4), prediction="blend",
+            random_state=1, **FAST),
     ],
     ids=[
         "snn",
@@ -223,6 +248,7 @@ def test_fast_path_agrees_with_predict_for_every_clustering(data, clustering, re
         "moe-linear",
         "moe-wide",
         "moe-1",
+        "moe-blend-deep",
     ],
 )
 def test_fast_path_agrees_with_predict_for_any_architecture(data, model):
@@ -488,6 +514,7 @@ def test_bad_labels_and_expert_counts_are_rejected(data, model, labels, message)
         (MoE(classifier_hidden=(50, 0)), "'classifier_hidden' parameter of MoE"),
         (MoE(retrain="both"), "The 'retrain' parameter"),
         (MoE(eps=0.0), "The 'eps' parameter"),
+        (MoE(prediction="mean"), "The 'prediction' parameter of MoE must be a str among"),
         (MoE(clustering="random", retrain="argmax"), "clustering='random' trains gate and"),
         (SNN(lr=0), r"The 'lr' parameter of SNN must be a float in the range \(0, inf\). Got 0"),
         (SNN(batch_size=0), "The 'batch_size' parameter of SNN must be 'auto' or an int"),

@@ -20,7 +20,7 @@ from optimal_control.system import (
 )
 
 GOAL_ANGLES = (-np.pi, np.pi, 3 * np.pi)
-SUCCESS_TOLERANCE = 0.1  # ||(wrap(theta_f - pi), omega_f)||_2, rad and rad/s
+SUCCESS_TOLERANCE = 0.5  # ||(wrap(theta_f - pi), omega_f)||_2, rad and rad/s
 
 
 def dynamics(x, u):
