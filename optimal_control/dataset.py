@@ -6,7 +6,8 @@ A dataset directory holds
   (the parameters, i.e. the initial state), ``z`` (the trajectory vector, paper layout; NaN when
   no solve converged), ``cost``, ``tf``, ``goal``, ``label`` (the system's expert label; -1 when
   failed; on load recomputed from ``z`` with the system's current ``expert_labels``, so a dataset
-  made before a system redefined its classes trains on the new ones), ``direction``, ``cusp``,
+  made before a system redefined its classes trains on the new ones; other labelings are computed
+  from ``z`` by ``System.labels``; datasets of older versions also hold ``direction``, ``cusp``),
   ``status``, ``converged``, where the best solution came from
   (``start``: the cold start index or -1; ``source_phase``: 0 cold, then the phase (manifest
   ``phases``) whose warm solve found it; ``source_neighbour``: the sample whose solution it was
@@ -131,7 +132,7 @@ def write_arrays(path: str, cols: dict[str, np.ndarray]) -> str:
 class Dataset:
     """A loaded dataset. ``P`` (n, d) parameters, ``Z`` (n, m) trajectory vectors (NaN rows where
     nothing converged), ``converged`` (n,) mask, ``meta`` a dict of per-sample arrays (``index``,
-    ``cost``, ``tf``, ``goal``, ``label``, ``direction``, ``cusp``, ``status``, ``start``,
+    ``cost``, ``tf``, ``goal``, ``label``, ``status``, ``start``,
     ``source_phase``, ``source_neighbour``, ``n_warm``, ``warm_failed``, ``start_status``
     (n, n_starts), ``start_iterations``, ``start_cost``, ``start_time``, ``warm_time``), the
     ``system``, the ``manifest`` dict and ``manifest_hash`` (identifies the content).
@@ -286,7 +287,7 @@ def load_dataset(directory: str, *, verify: bool = True, system=None) -> Dataset
                            f"{system.trajectory_dim})")
     labels = np.full(len(P), -1, dtype=np.int64)
     if converged.any():
-        labels[converged] = system.labels(Z[converged])
+        labels[converged] = system.classes(Z[converged])
     relabelled = int((labels != cols["label"]).sum())
     cols["label"] = labels
     return Dataset(directory, P, Z, converged, cols, system, manifest, content_hash(manifest),

@@ -379,10 +379,7 @@ def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, wor
     Z = state["z"]
     labels = np.full(len(P), -1, dtype=np.int64)
     if conv.any():
-        labels[conv] = system.labels(Z[conv])
-    direction, cusp = solve.direction_and_cusp(system, Z)
-    direction[~conv] = 0
-    cusp[~conv] = False
+        labels[conv] = system.classes(Z[conv])
     status = solve.best_status(state)
     tf = np.where(conv, Z[:, -1], np.nan)
     entries = []
@@ -390,7 +387,7 @@ def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, wor
         cols = {
             "index": rows.astype(np.int64), "p": P[rows], "z": Z[rows], "cost": state["cost"][rows],
             "tf": tf[rows], "goal": state["goal"][rows], "label": labels[rows],
-            "direction": direction[rows], "cusp": cusp[rows], "status": status[rows],
+            "status": status[rows],
             "converged": conv[rows], "start": state["start"][rows],
             "source_phase": state["source_sweep"][rows],
             "source_neighbour": state["source_neighbour"][rows],
@@ -431,7 +428,8 @@ def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, wor
         "fill": fill_summary,
         "sweeps": sweeps,
         "shards": entries,
-        "solver_options": {"cold": _plain(COLD_OPTIONS), "warm": _plain(WARM_OPTIONS)},
+        "solver_options": {"cold": _plain({**COLD_OPTIONS, **system.ocp.ipopt_options}),
+                           "warm": _plain({**WARM_OPTIONS, **system.ocp.ipopt_options})},
         "wall_time_s": round(clock.total(), 3),
         "backend": backend, "workers": int(workers), "codegen_library": library is not None,
         "host": platform.node(),

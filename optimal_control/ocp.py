@@ -69,7 +69,8 @@ class Transcription:
         system: the System.
         jit: compile the NLP functions with CasADi's JIT (gcc). Falls back to the interpreted
             (SX virtual machine) functions when compiling fails; ``self.jit`` tells which.
-        options: extra IPOPT/nlpsol options for both solvers.
+        options: extra IPOPT/nlpsol options for both solvers (over the system's
+            ``ocp.ipopt_options``).
     """
 
     def __init__(self, system: System, *, jit: bool = False, library: str | None = None,
@@ -119,7 +120,7 @@ class Transcription:
             self.goal_lbg.append(lb)
             self.goal_ubg.append(ub)
 
-        extra = dict(options or {})
+        extra = {**system.ocp.ipopt_options, **(options or {})}
         self.jit = False
         self.library = None
         self.nlp = nlp

@@ -1,11 +1,14 @@
 """The system registry: entry points of group ``trajmoe.systems`` plus local files.
 
 A broken plugin never stops the others from loading: each entry records its own error, and the
-error is raised only when that system is selected.
+error is raised only when that system is selected. Entry points are loaded lazily: ``get(name)``
+imports and builds only that plugin; ``entries()`` (``trajmoe systems``) builds every one. The
+process-wide ``default_registry()`` behind ``get_system`` builds each system once per process.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import os
@@ -82,18 +85,32 @@ class Registry:
 
     def __init__(self, *, discover: bool = True, group: str = GROUP):
         self._entries: dict[str, Entry] = {}
+        self._pending: dict[str, tuple[str, Callable]] = {}  # entry points not yet loaded
+        self._files: dict[tuple, Entry] = {}
         if discover:
             for ep in sorted(metadata.entry_points(group=group), key=lambda e: e.name):
                 dist = f"{ep.dist.name} {ep.dist.version}" if ep.dist else "unknown distribution"
-                self._add(ep.name, f"entry point {ep.value} ({dist})", ep.load)
+                self._pending[ep.name] = (f"entry point {ep.value} ({dist})", ep.load)
+
+    def _load_pending(self, name: str) -> None:
+        if name in self._pending:
+            source, load = self._pending.pop(name)
+            self._add(name, source, load)
 
     def add_factory(self, name: str, factory: Callable[[], System], source: str = "code") -> Entry:
         return self._add(name, source, lambda: factory)
 
     def load_file(self, spec: str) -> Entry:
-        """Load ``path/to/file.py:factory`` (factory defaults to ``make_system``)."""
+        """Load ``path/to/file.py:factory`` (factory defaults to ``make_system``); once per
+        file version (path and modification time)."""
         path, _, attr = spec.partition(":")
         attr = attr or "make_system"
+        try:
+            key = (os.path.abspath(path), os.stat(path).st_mtime_ns, attr)
+        except OSError:
+            key = None
+        if key in self._files:
+            return self._store(self._files[key])
         label = f"file {spec}"
 
         def load():
@@ -109,7 +126,10 @@ class Registry:
                 raise AttributeError(f"{path} has no attribute {attr!r}")
             return getattr(module, attr)
 
-        return self._add(None, label, load)
+        entry = self._add(None, label, load)
+        if key is not None:
+            self._files[key] = entry
+        return entry
 
     def _add(self, name: str | None, source: str, load_factory) -> Entry:
         label = name or source
@@ -142,13 +162,19 @@ class Registry:
         return entry
 
     def entries(self) -> list[Entry]:
+        """Every entry, each plugin loaded and built (and checked) first."""
+        for name in list(self._pending):
+            self._load_pending(name)
         return sorted(self._entries.values(), key=lambda e: e.name)
 
     def names(self) -> list[str]:
-        return sorted(self._entries)
+        """Every known name (without loading any plugin)."""
+        return sorted({*self._entries, *self._pending})
 
     def get(self, name: str) -> System:
-        """The System called ``name``; a clear TrajmoeError when unknown or broken."""
+        """The System called ``name`` (only its plugin is loaded); a clear TrajmoeError when
+        unknown or broken."""
+        self._load_pending(name)
         if name not in self._entries:
             raise SystemNotFound(name, self.names())
         entry = self._entries[name]
@@ -164,11 +190,24 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
+@functools.cache
+def default_registry() -> Registry:
+    """The installed systems, discovered once per process (each built when first asked for)."""
+    return Registry()
+
+
+@functools.cache
+def _file_registry() -> Registry:
+    return Registry(discover=False)
+
+
 def get_system(spec: str, registry: Registry | None = None) -> System:
-    """A system by registry name, or from ``path/to/file.py[:factory]``."""
+    """A system by registry name, or from ``path/to/file.py[:factory]``; built once per process
+    (with the default registry)."""
     if spec.partition(":")[0].endswith(".py"):
-        entry = (registry or Registry(discover=False)).load_file(spec)
+        # files in their own registry: a file's system never replaces an installed one
+        entry = (registry or _file_registry()).load_file(spec)
         if entry.error is not None:
             raise PluginError(f"system file {spec} is broken: {entry.error}")
         return entry.system
-    return (registry or Registry()).get(spec)
+    return (registry or default_registry()).get(spec)

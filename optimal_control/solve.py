@@ -286,7 +286,7 @@ def state_labels(system: System, state: dict) -> np.ndarray:
     conv = np.asarray(state["converged"], bool)
     labels = np.full(len(conv), -1, dtype=np.int64)
     if conv.any():
-        labels[conv] = system.labels(state["z"][conv])
+        labels[conv] = system.classes(state["z"][conv])
     return labels
 
 
@@ -301,24 +301,6 @@ def best_status(state: dict) -> np.ndarray:
             out[i] = (sorted(c.items(), key=lambda kv: (-kv[1], kv[0]))[0][0] if c
                       else "no_converged_neighbour")
     return out
-
-
-def direction_and_cusp(system: System, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Forward (+1) / backward (-1) by the sign of v at the last knot before the end (how the
-    trajectory arrives; 0 when the system has no state named 'v'), and whether v changes sign
-    along the trajectory (a cusp)."""
-    n = len(Z)
-    if "v" not in system.state_names:
-        return np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
-    X, _, _ = system.unpack(np.nan_to_num(Z))
-    v = X[:, :, system.state_names.index("v")]
-    direction = np.where(v[:, -2] >= 0, 1, -1).astype(np.int64)
-    vs = np.where(np.abs(v) > 1e-3, np.sign(v), 0.0)
-    cusp = np.zeros(n, dtype=bool)
-    for i in range(n):
-        nz = vs[i][vs[i] != 0]
-        cusp[i] = bool(len(nz) > 1 and np.any(nz[1:] != nz[:-1]))
-    return direction, cusp
 
 
 def now() -> float:

@@ -10,18 +10,19 @@ controls (N - 1) * nu, then the final time tf.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
 import os
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from optimal_control.errors import SystemDefinitionError
+from optimal_control.errors import SystemDefinitionError, TrajmoeError
 
 Array = np.ndarray
 
@@ -46,22 +47,35 @@ class Goal:
 class OCP:
     """The optimal control problem: min  time_weight * tf + integral of u' R u dt.
 
+    Required: ``tf_bounds``, the control bounds, ``control_weights`` (R) and ``goals`` (one
+    terminal set per homotopy class). The rest has defaults: 25 knots, 2 RK4 substeps per
+    interval, unbounded states (``x_lower`` / ``x_upper`` None), no extra IPOPT options.
+
     ``initial_guess(x0, goal, guess, n_knots) -> (X (N, nx), U (N-1, nu), tf)`` builds the cold
     start named ``guess`` (one of ``guesses``) toward ``goal``. Every (goal, guess) pair is a start.
+    Default: ``straight_line_guess`` (one per goal). ``ipopt_options`` are merged into both
+    solvers' options (cold and warm starts), e.g. ``{"ipopt.max_iter": 3000}``.
     """
 
-    n_knots: int
-    substeps: int
     tf_bounds: tuple[float, float]
     u_lower: tuple[float, ...]
     u_upper: tuple[float, ...]
-    x_lower: tuple[float, ...]
-    x_upper: tuple[float, ...]
     control_weights: tuple[float, ...]
     goals: tuple[Goal, ...]
-    initial_guess: Callable[[Array, Goal, str, int], tuple[Array, Array, float]]
+    n_knots: int = 25
+    substeps: int = 2
+    x_lower: tuple[float, ...] | None = None
+    x_upper: tuple[float, ...] | None = None
+    initial_guess: Callable[[Array, Goal, str, int], tuple[Array, Array, float]] | None = None
     guesses: tuple[str, ...] = ("default",)
     time_weight: float = 1.0
+    ipopt_options: Mapping[str, Any] = field(default_factory=dict, hash=False)
+
+    def __post_init__(self):
+        if self.initial_guess is None:
+            object.__setattr__(self, "initial_guess", functools.partial(
+                straight_line_guess, nu=len(self.u_lower),
+                tf=math.sqrt(self.tf_bounds[0] * self.tf_bounds[1])))
 
     @property
     def starts(self) -> list[tuple[int, str]]:
@@ -70,7 +84,7 @@ class OCP:
 
     def settings(self) -> dict[str, Any]:
         """The numbers that define the OCP (for manifests and hashes)."""
-        return {
+        out = {
             "n_knots": self.n_knots,
             "substeps": self.substeps,
             "tf_bounds": list(self.tf_bounds),
@@ -83,6 +97,18 @@ class OCP:
             "goals": [{"name": g.name, "target": list(g.target)} for g in self.goals],
             "guesses": list(self.guesses),
         }
+        if self.ipopt_options:  # absent when empty: hashes of older datasets stay valid
+            out["ipopt_options"] = {k: self.ipopt_options[k] for k in sorted(self.ipopt_options)}
+        return out
+
+
+def straight_line_guess(x0, goal: Goal, guess: str, n_knots: int, *, nu: int, tf: float):
+    """The default cold start: every state on a straight line from x0 to the goal (free entries
+    stay at x0), zero controls, the given tf (default: the geometric mean of the tf bounds)."""
+    x0 = np.asarray(x0, dtype=float)
+    target = np.array([x0[i] if t is None else float(t) for i, t in enumerate(goal.target)])
+    s = np.linspace(0.0, 1.0, n_knots)[:, None]
+    return x0 + s * (target - x0), np.zeros((n_knots - 1, nu)), tf
 
 
 @dataclass(frozen=True)
@@ -96,8 +122,8 @@ class Sampling:
 
     lower: tuple[float, ...]
     upper: tuple[float, ...]
-    train_n: int
-    validation_n: int
+    train_n: int = 1000
+    validation_n: int = 1000
     grid_steps: tuple[float, ...] | None = None
 
     def grid(self) -> Array:
@@ -161,28 +187,81 @@ class Validation:
     - ``openloop_tol``: max final-state discrepancy (inf-norm, angles wrapped) after it.
     """
 
-    derivative_rtol: float
-    openloop_horizon: float
-    openloop_tol: float
+    derivative_rtol: float = 1e-6
+    openloop_horizon: float = 3.0
+    openloop_tol: float = 1e-6
+
+
+@dataclass(frozen=True)
+class TrackingSettings:
+    """The TVLQR tracker's defaults for this system (``tracking.rollout.Tracker``): the one
+    place they live. ``Q``, ``R``, ``Qf`` None: ``tracking.rollout.default_weights``."""
+
+    control_rate: float = 50.0
+    settle_time: float = 2.0
+    Q: Any = None
+    R: Any = None
+    Qf: Any = None
+    interpolation: str = "hermite"
+    substeps: int = 2
+    divergence_limit: float = 1e3
+
+
+@dataclass(frozen=True)
+class RLTask:
+    """The system's deep-RL task (gymnasium env, PPO baseline)."""
+
+    state_weights: tuple[float, ...]  # Q on the wrapped state error (len nx)
+    control_weights: tuple[float, ...]  # R on the action (len nu)
+    # name -> (lower, upper) initial states; "full" (the sampling box) is always added
+    regions: Mapping[str, tuple[tuple[float, ...], tuple[float, ...]]] = field(
+        default_factory=dict, hash=False)
+    env_id: str | None = None  # default f"trajmoe/{name.capitalize()}-v0"
+    control_dt: float = 0.1
+    max_steps: int = 100
+    goal_radius: float = 0.1
+
+
+@dataclass(frozen=True)
+class ReportFigures:
+    """Declarative figures of the system's experiment report (drawn by eval)."""
+
+    plane: tuple[int, int] = (0, 1)  # parameter indices for x / y axes
+    final_state: int | None = None  # state whose predicted FINAL value is mapped over the plane
+    final_scale: float = 1.0  # value shown = value / final_scale
+    final_label: str = ""  # colour-bar label
 
 
 @dataclass(frozen=True)
 class System:
     """One OCP family on one MJCF model.
 
-    Attributes:
+    Required:
         name: registry name (lowercase, no spaces).
-        mjcf: a path to an MJCF file, or the MJCF XML itself.
+        mjcf: a path to an MJCF file, or the MJCF XML itself. A path keeps its directory, so
+            relative ``<include file=...>``, meshes and textures resolve beside the file; an XML
+            string has no directory: it must be self-contained (no relative includes or asset
+            files) and cannot be compiled into the model hash with its includes.
         state_names / control_names: one name per OCP state / control entry.
         angle_states: indices of states that are angles (wrapped when compared).
         dynamics: ``dynamics(x, u) -> xdot`` on CasADi symbols (the planning model).
-        ocp, sampling, mujoco, validation: see their classes.
-        success_error: ``success_error(final_states (n, nx)) -> (n,)``; success is error below
-            ``success_tolerance``.
+        ocp, sampling: see their classes (bounds, cost weights, goals; the sampling box).
+        success_tolerance: success is ``success_error`` below it.
+
+    Derived unless given:
+        mujoco: ``joint_state_map(nx // 2)``: the state is (qpos, qvel) and the controls are
+            ``ctrl``.
+        validation: ``Validation()`` (derivative rtol 1e-6, 3 s open loop to 1e-6).
+        success_error: ``success_error(final_states (n, nx)) -> (n,)``; default the distance to
+            the nearest goal over the states the goal constrains, angles wrapped
+            (``nearest_goal_error``).
         expert_labels: ``expert_labels(system, Z (n, m)) -> (n,) ints`` in [0, n_experts): the
-            paper's "custom clustering".
-        n_experts: number of custom clusters.
-        description: one line for ``trajmoe systems``.
+            paper's "custom clustering"; default the goal the final knot is nearest to.
+        n_experts: number of custom clusters; default the number of goals.
+
+    Optional parts the system owns: ``labelings`` (extra named labelings, Z -> ints; see
+    ``labels``), ``rl_task`` (``RLTask``), ``figures`` (``ReportFigures``), ``tracking``
+    (``TrackingSettings``), ``description`` (one line for ``trajmoe systems``).
     """
 
     name: str
@@ -193,12 +272,17 @@ class System:
     dynamics: Callable[[Any, Any], Any]
     ocp: OCP
     sampling: Sampling
-    mujoco: MujocoMap
-    validation: Validation
-    success_error: Callable[[Array], Array]
     success_tolerance: float
-    expert_labels: Callable[[System, Array], Array]
-    n_experts: int
+    mujoco: MujocoMap | None = None
+    validation: Validation = field(default_factory=Validation)
+    success_error: Callable[[Array], Array] | None = None
+    expert_labels: Callable[[System, Array], Array] | None = None
+    n_experts: int | None = None
+    labelings: Mapping[str, Callable[[System, Array], Array]] = field(
+        default_factory=dict, hash=False)
+    rl_task: RLTask | None = None
+    figures: ReportFigures | None = None
+    tracking: TrackingSettings = field(default_factory=TrackingSettings)
     description: str = ""
     _cache: dict = field(default_factory=dict, repr=False, compare=False, hash=False)
 
@@ -347,13 +431,47 @@ class System:
         )
 
     # -- labels and success ------------------------------------------------------------------
-    def labels(self, Z: Array) -> Array:
-        labels = np.asarray(self.expert_labels(self, np.atleast_2d(Z)), dtype=np.int64)
-        return labels
+    def classes(self, Z: Array) -> Array:
+        """The expert class of each trajectory (n,) in [0, n_experts): the dataset's ``label``."""
+        Z = np.atleast_2d(Z)
+        if self.expert_labels is not None:
+            return np.asarray(self.expert_labels(self, Z), dtype=np.int64)
+        return nearest_goal_labels(self, Z)
+
+    @property
+    def labeling_names(self) -> tuple[str, ...]:
+        return ("expert", *self.labelings)
+
+    def labels(self, Z: Array, labeling: str = "expert") -> Array:
+        """Training labels 0..k-1 of trajectories Z (n, m) by a named labeling.
+
+        ``expert``: the expert classes (``classes``), renumbered in order. Another labeling
+        (``labelings[name](system, Z)``) refines them: a part of fewer than 2 samples joins the
+        part of the smallest label in its expert class; the result is renumbered in order.
+        """
+        if labeling not in self.labeling_names:
+            raise TrajmoeError(f"system {self.name!r} has no labeling {labeling!r} "
+                               f"(known: {', '.join(self.labeling_names)})")
+        Z = np.atleast_2d(Z)
+        classes = self.classes(Z)
+        labels = classes
+        if labeling != "expert":
+            labels = np.asarray(self.labelings[labeling](self, Z), dtype=np.int64)
+            _, part, counts = np.unique(labels, return_inverse=True, return_counts=True)
+            for i in np.flatnonzero(counts[part] < 2):
+                labels[i] = labels[classes == classes[i]].min()
+        return np.unique(labels, return_inverse=True)[1].astype(np.int64).reshape(-1)
+
+    def final_error(self, final_states: Array) -> Array:
+        """The success error of final states (n, nx) -> (n,)."""
+        x = np.atleast_2d(final_states)
+        if self.success_error is not None:
+            return np.asarray(self.success_error(x), dtype=float)
+        return nearest_goal_error(self, x)
 
     def succeeded(self, final_states: Array) -> tuple[Array, Array]:
         """(errors, success flags) for final states (n, nx)."""
-        err = np.asarray(self.success_error(np.atleast_2d(final_states)), dtype=float)
+        err = self.final_error(final_states)
         return err, err < self.success_tolerance
 
     def settings(self) -> dict[str, Any]:
@@ -388,6 +506,37 @@ def rk4(f, x, u, h, substeps: int = 1):
         k4 = f(x + h * k3, u)
         x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return x
+
+
+def goal_arrays(system: System) -> tuple[Array, Array]:
+    """(targets (n_goals, nx) with 0 where free, mask (nx,) of the states a goal constrains)."""
+    goals = system.ocp.goals
+    targets = np.array([[0.0 if t is None else float(t) for t in g.target] for g in goals])
+    return targets, np.array([t is not None for t in goals[0].target])
+
+
+def nearest_goal_error(system: System, final_states: Array) -> Array:
+    """The default success error: Euclidean distance to the nearest goal over the states the
+    goals constrain, angle entries wrapped (so any upright 2k pi + pi counts)."""
+    targets, _ = goal_arrays(system)
+    x = np.atleast_2d(np.asarray(final_states, dtype=float))
+    angles = list(system.angle_states)
+    best = np.full(len(x), np.inf)
+    for goal, target in zip(system.ocp.goals, targets, strict=True):
+        d = x - target
+        d[:, angles] = wrap_angle(d[:, angles])
+        used = [i for i, t in enumerate(goal.target) if t is not None]
+        best = np.minimum(best, np.sqrt(np.sum(d[:, used] ** 2, axis=1)))
+    return best
+
+
+def nearest_goal_labels(system: System, Z: Array) -> Array:
+    """The default expert class: the goal the final knot is nearest to (raw angles: the goals
+    of different homotopy classes differ by whole turns)."""
+    X, _, _ = system.unpack(Z)
+    targets, mask = goal_arrays(system)
+    d = X[:, -1, None, :] - targets[None]
+    return np.argmin(np.sum((d * mask) ** 2, axis=2), axis=1).astype(np.int64)
 
 
 def headless_gl() -> None:
@@ -428,18 +577,37 @@ def _check_system(s: System) -> None:
     if not all(isinstance(i, int) and 0 <= i < nx for i in s.angle_states):
         fail("angle_states", f"must be state indices in [0, {nx}), got {s.angle_states!r}")
     for fname in ("dynamics", "success_error", "expert_labels"):
-        if not callable(getattr(s, fname)):
-            fail(fname, f"must be callable, got {type(getattr(s, fname)).__name__}")
+        v = getattr(s, fname)
+        if not callable(v) and not (v is None and fname != "dynamics"):
+            fail(fname, f"must be callable, got {type(v).__name__}")
+    if s.mujoco is None:
+        if nx % 2:
+            fail("mujoco", f"must be given: {nx} states are not (qpos, qvel) of equal sizes")
+        object.__setattr__(s, "mujoco", joint_state_map(nq=nx // 2))
     for fname, typ in (("ocp", OCP), ("sampling", Sampling), ("mujoco", MujocoMap),
-                       ("validation", Validation)):
+                       ("validation", Validation), ("tracking", TrackingSettings)):
         if not isinstance(getattr(s, fname), typ):
             fail(fname, f"must be a {typ.__name__}, got {type(getattr(s, fname)).__name__}")
+    for fname, typ in (("rl_task", RLTask), ("figures", ReportFigures)):
+        if getattr(s, fname) is not None and not isinstance(getattr(s, fname), typ):
+            fail(fname, f"must be a {typ.__name__} or None, got "
+                        f"{type(getattr(s, fname)).__name__}")
+    if not isinstance(s.labelings, Mapping) or not all(
+            isinstance(k, str) and k != "expert" and callable(v) for k, v in s.labelings.items()):
+        fail("labelings", "must map names (not 'expert') to callables labeling(system, Z)")
+    if s.n_experts is None:
+        object.__setattr__(s, "n_experts", len(s.ocp.goals))
     if not isinstance(s.n_experts, int) or s.n_experts < 1:
         fail("n_experts", f"must be a positive int, got {s.n_experts!r}")
     if not isinstance(s.success_tolerance, (int, float)) or not s.success_tolerance > 0:
         fail("success_tolerance", f"must be a positive number, got {s.success_tolerance!r}")
 
     o = s.ocp
+    for fname in ("x_lower", "x_upper"):  # unbounded states unless given
+        if getattr(o, fname) is None:
+            bound = -np.inf if fname == "x_lower" else np.inf
+            o = dataclasses.replace(o, **{fname: (bound,) * nx})
+            object.__setattr__(s, "ocp", o)
     if not isinstance(o.n_knots, int) or o.n_knots < 2:
         fail("ocp.n_knots", f"must be an int >= 2, got {o.n_knots!r}")
     if not isinstance(o.substeps, int) or o.substeps < 1:
@@ -474,3 +642,14 @@ def _check_system(s: System) -> None:
         len(sm.grid_steps) != nx or any(st <= 0 for st in sm.grid_steps)
     ):
         fail("sampling.grid_steps", f"must be {nx} positive steps")
+
+    t = s.rl_task
+    if t is not None:
+        if len(t.state_weights) != nx or len(t.control_weights) != nu:
+            fail("rl_task", f"needs {nx} state_weights and {nu} control_weights")
+        for region, (lo_r, hi_r) in t.regions.items():
+            if len(lo_r) != nx or len(hi_r) != nx:
+                fail("rl_task.regions", f"{region!r} needs {nx} entries per bound")
+        if t.env_id is None:
+            object.__setattr__(s, "rl_task", dataclasses.replace(
+                t, env_id=f"trajmoe/{s.name.capitalize()}-v0"))

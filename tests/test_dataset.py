@@ -40,7 +40,7 @@ def test_reference_is_complete(reference):
     assert len(ds) == N and ds.P.shape == (N, 2) and ds.Z.shape == (N, 75)
     assert ds.converged.all()
     assert set(np.unique(ds.label)) <= {0, 1, 2}
-    np.testing.assert_array_equal(ds.label, ds.system.labels(ds.Z))
+    np.testing.assert_array_equal(ds.label, ds.system.classes(ds.Z))
     np.testing.assert_allclose(ds.tf, ds.Z[:, -1])
     assert ds.meta["start_status"].shape == (N, 3)
     assert ds.meta["start_time"].shape == (N, 3)

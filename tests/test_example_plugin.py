@@ -103,7 +103,7 @@ def test_goals_guesses_labels_and_success(system):
         np.testing.assert_allclose(X[-1], o.goals[gi].target)
         assert np.all(np.abs(X[:, 0]) <= o.x_upper[0])
         Z.append(system.pack(X, U, tf))
-    labels = system.labels(np.array(Z))
+    labels = system.classes(np.array(Z))
     np.testing.assert_array_equal(labels, [gi for gi, _ in o.starts])
     finals = np.array([
         [0, np.pi, 0, 0], [0, -np.pi, 0, 0], [0, 3 * np.pi, 0, 0],  # every upright at rest

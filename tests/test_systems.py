@@ -1,6 +1,7 @@
 """The System spec, the registry and its plugin defects, physics validation, dm_control."""
 
 import json
+import os
 import textwrap
 
 import numpy as np
@@ -12,21 +13,27 @@ from tracking.dmc import environment
 from tracking.physics_check import validate_system
 
 BUILTINS = ["pendulum", "vehicle"]
+#: a plugin that states only the required fields (tests/minimal_system.py)
+MINIMAL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "minimal_system.py")
 
 
 def registered():
     return [e.name for e in Registry().entries() if e.healthy]
 
 
-# -- conformance: the same checks over every registered system ------------------------------
-@pytest.mark.parametrize("name", registered())
+def conformance():
+    return [*registered(), MINIMAL]
+
+
+# -- conformance: the same checks over every registered system and the minimal plugin --------
+@pytest.mark.parametrize("name", conformance())
 def test_every_registered_system_passes_physics_validation(name):
     report = validate_system(get_system(name), n=1000, n_sequences=3)
     assert report.passed, report.to_dict()
     assert report.derivative_samples == 1000
 
 
-@pytest.mark.parametrize("name", registered())
+@pytest.mark.parametrize("name", conformance())
 def test_trajectory_layout_round_trips(name):
     s = get_system(name)
     rng = np.random.default_rng(0)
@@ -36,7 +43,7 @@ def test_trajectory_layout_round_trips(name):
     np.testing.assert_array_equal(s.pack(X, U, tf), Z)
 
 
-@pytest.mark.parametrize("name", registered())
+@pytest.mark.parametrize("name", conformance())
 def test_dm_control_environment_matches_the_system(name):
     s = get_system(name)
     env = environment(s, random=3, control_timestep=0.02)
@@ -95,7 +102,7 @@ def test_expert_labels_recover_the_goal():
     X = np.zeros((3, 25, 2))
     X[:, -1, 0] = [-np.pi, np.pi, 3 * np.pi]
     Z = p.pack(X, np.zeros((3, 24, 1)), np.ones(3))
-    np.testing.assert_array_equal(p.labels(Z), [0, 1, 2])
+    np.testing.assert_array_equal(p.classes(Z), [0, 1, 2])
 
 
 def test_vehicle_direction_is_how_the_trajectory_arrives():
@@ -109,7 +116,7 @@ def test_vehicle_direction_is_how_the_trajectory_arrives():
     X[3, :-1, 3] = -2.0
     Z = veh.pack(X, np.zeros((4, 24, 2)), np.ones(4))
     assert X[1, :, 3].sum() > 0
-    np.testing.assert_array_equal(veh.labels(Z), [2, 3, 4, 1])
+    np.testing.assert_array_equal(veh.classes(Z), [2, 3, 4, 1])
 
 
 def test_success_wraps_any_upright():

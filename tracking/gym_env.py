@@ -8,14 +8,16 @@
   the vehicle the steering command u_θ·v is held over the period).
 - Reward (the authors' code), on the error s = state − goal with angles wrapped:
   ``‖s‖ < goal_radius (0.1)``: +1 and the episode terminates; else ``‖s‖ < 1``: 1 − ‖s‖; else
-  −(Σ Q s² + Σ R a² + 1)·dt. Vehicle Q = (0.1, 0.1, 0.05, 0.1), R = (0.1, 0.1).
+  −(Σ Q s² + Σ R a² + 1)·dt, Q and R from the system's ``rl_task`` (``RLTask``; 0.1 everywhere
+  for a system without one).
 - Episodes are truncated after ``max_steps`` (100) steps. Initial states are uniform in the
-  selected region (a named one of ``REGIONS`` or explicit bounds), from the ``reset`` seed.
+  selected region (a named one of ``rl_task.regions``, "full" = the sampling box, or explicit
+  bounds), from the ``reset`` seed.
 
 ``info`` carries the OCP ``state``, the ``distance`` ‖s‖ and, at an episode's end,
 ``is_success`` by the System's own criterion ``system.succeeded`` on the final state.
 
-Registration: ``register_envs()`` registers ``trajmoe/<Name>-v0`` for every built-in system.
+Registration: ``register_envs()`` registers ``rl_task.env_id`` for every system with an RL task.
 gymnasium ≥ 1.0 no longer loads the ``gymnasium.envs`` entry-point group on import (0.2x did,
 through ``load_plugin_envs``), so ``gymnasium.make("tracking.gym_env:trajmoe/Vehicle-v0")``
 (module prefix: imports this module, which registers) is the form that works everywhere.
@@ -29,25 +31,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from optimal_control.system import System, wrap_angle
-
-#: Reward weights per system name (Q on the wrapped state error, R on the controls). The vehicle's
-#: are the authors'; the pendulum's are ours (same scale). Other systems get 0.1 everywhere.
-REWARD_WEIGHTS: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
-    "vehicle": ((0.1, 0.1, 0.05, 0.1), (0.1, 0.1)),
-    "pendulum": ((0.1, 0.1), (0.1,)),
-}
-
-#: Named regions of initial states (paper §IV); "full" is always the system's sampling box.
-REGIONS: dict[str, dict[str, tuple[tuple[float, ...], tuple[float, ...]]]] = {
-    "vehicle": {
-        "small": ((5.0, 5.0, 0.0, 0.0), (10.0, 10.0, 0.0, 0.0)),
-        "medium": ((0.0, 5.0, 0.0, 0.0), (10.0, 10.0, 0.0, 0.0)),
-        "medhard": ((-10.0, 5.0, 0.0, 0.0), (10.0, 10.0, 0.0, 0.0)),
-    },
-}
-
-ENV_IDS = {"pendulum": "trajmoe/Pendulum-v0", "vehicle": "trajmoe/Vehicle-v0"}
+from optimal_control.system import RLTask, System, wrap_angle
 
 
 def _system(system: System | str) -> System:
@@ -58,9 +42,16 @@ def _system(system: System | str) -> System:
     return get_system(system)
 
 
+def _rl_task(system: System) -> RLTask:
+    """The system's RL task; a system without one gets 0.1 weights and no named regions."""
+    if system.rl_task is not None:
+        return system.rl_task
+    return RLTask((0.1,) * system.nx, (0.1,) * system.nu,
+                  env_id=f"trajmoe/{system.name.capitalize()}-v0")
+
+
 def region_names(system: System | str) -> list[str]:
-    name = system.name if isinstance(system, System) else system
-    return [*REGIONS.get(name, {}), "full"]
+    return [*_rl_task(_system(system)).regions, "full"]
 
 
 def region_bounds(system: System | str, region: str = "full") -> tuple[np.ndarray, np.ndarray]:
@@ -70,7 +61,7 @@ def region_bounds(system: System | str, region: str = "full") -> tuple[np.ndarra
     s = _system(system)
     if region == "full":
         return np.asarray(s.sampling.lower, float), np.asarray(s.sampling.upper, float)
-    known = REGIONS.get(s.name, {})
+    known = _rl_task(s).regions
     if region not in known:
         raise TrajmoeError(
             f"unknown region {region!r} for system {s.name!r} (known: "
@@ -107,12 +98,16 @@ class TaskSpec:
     shaping_radius: float
 
     @classmethod
-    def make(cls, system: System, *, control_dt: float = 0.1, max_steps: int = 100,
-             Q=None, R=None, goal_radius: float = 0.1, shaping_radius: float = 1.0,
-             timestep: float | None = None) -> TaskSpec:
-        qd, rd = REWARD_WEIGHTS.get(system.name, ((0.1,) * system.nx, (0.1,) * system.nu))
-        Q = np.asarray(qd if Q is None else Q, float)
-        R = np.asarray(rd if R is None else R, float)
+    def make(cls, system: System, *, control_dt: float | None = None,
+             max_steps: int | None = None, Q=None, R=None, goal_radius: float | None = None,
+             shaping_radius: float = 1.0, timestep: float | None = None) -> TaskSpec:
+        """Arguments left None come from the system's ``rl_task``."""
+        rl = _rl_task(system)
+        control_dt = rl.control_dt if control_dt is None else control_dt
+        max_steps = rl.max_steps if max_steps is None else max_steps
+        goal_radius = rl.goal_radius if goal_radius is None else goal_radius
+        Q = np.asarray(rl.state_weights if Q is None else Q, float)
+        R = np.asarray(rl.control_weights if R is None else R, float)
         if Q.shape != (system.nx,) or R.shape != (system.nu,):
             raise ValueError(f"Q needs {system.nx} entries and R {system.nu}")
         target = system.ocp.goals[0].target
@@ -167,9 +162,10 @@ class SystemEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, system: System | str = "vehicle", region: str = "full", *,
-                 low=None, high=None, control_dt: float = 0.1, max_steps: int = 100,
-                 Q=None, R=None, goal_radius: float = 0.1, shaping_radius: float = 1.0):
+    def __init__(self, system: System | str, region: str = "full", *,
+                 low=None, high=None, control_dt: float | None = None,
+                 max_steps: int | None = None, Q=None, R=None, goal_radius: float | None = None,
+                 shaping_radius: float = 1.0):
         self.system = _system(system)
         self.task = TaskSpec.make(self.system, control_dt=control_dt, max_steps=max_steps, Q=Q,
                                   R=R, goal_radius=goal_radius, shaping_radius=shaping_radius)
@@ -239,15 +235,9 @@ class SystemEnv(gym.Env):
         return self.task.observe(x), reward, terminated, truncated, info
 
 
-def _entry(system_name: str):
-    def make(**kwargs):
-        return SystemEnv(system_name, **kwargs)
-    make.__name__ = f"make_{system_name}_env"
-    return make
-
-
 def register_envs() -> None:
-    """Register ``trajmoe/Pendulum-v0`` and ``trajmoe/Vehicle-v0`` (idempotent).
+    """Register the ``rl_task.env_id`` (e.g. ``trajmoe/Vehicle-v0``) of every installed system
+    that has an RL task (idempotent; builds the systems, so only RL code imports this module).
 
     The function the ``gymnasium.envs`` entry point names (loaded by gymnasium < 1.0 on import);
     importing this module also calls it, so ``gym.make("tracking.gym_env:trajmoe/Vehicle-v0")``
@@ -255,13 +245,15 @@ def register_envs() -> None:
     """
     from gymnasium.envs.registration import registry
 
-    for name, env_id in ENV_IDS.items():
-        if env_id not in registry:
-            # entry point as a string so the registry stays picklable for SubprocVecEnv
-            gym.register(id=env_id, entry_point=f"tracking.gym_env:make_{name}_env")
+    from optimal_control.registry import default_registry
 
+    for entry in default_registry().entries():
+        if entry.healthy and entry.system.rl_task is not None:
+            env_id = entry.system.rl_task.env_id
+            if env_id not in registry:
+                # entry point as a string so the registry stays picklable for SubprocVecEnv
+                gym.register(id=env_id, entry_point="tracking.gym_env:SystemEnv",
+                             kwargs={"system": entry.name})
 
-make_pendulum_env = _entry("pendulum")
-make_vehicle_env = _entry("vehicle")
 
 register_envs()

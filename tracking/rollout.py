@@ -157,7 +157,7 @@ def _pad(a: np.ndarray, length: int) -> np.ndarray:
 class Tracker:
     """TVLQR tracking of a System's trajectory vectors in MuJoCo.
 
-    Args:
+    Args (None: the system's ``TrackingSettings``, ``system.tracking``):
         system: the System (its MJCF is the simulator, its CasADi dynamics the planning model).
         control_rate: controller frequency in Hz; the period is rounded to a whole number of
             physics steps (the model's timestep).
@@ -175,9 +175,20 @@ class Tracker:
             copy (with collision detection off when no geom pair can collide).
     """
 
-    def __init__(self, system: System, control_rate: float = 50.0, settle_time: float = 2.0,
-                 Q=None, R=None, Qf=None, interpolation: str = "hermite", substeps: int = 2,
-                 divergence_limit: float = 1e3, max_tf: float | None = None, model=None):
+    def __init__(self, system: System, control_rate: float | None = None,
+                 settle_time: float | None = None, Q=None, R=None, Qf=None,
+                 interpolation: str | None = None, substeps: int | None = None,
+                 divergence_limit: float | None = None, max_tf: float | None = None, model=None):
+        # arguments left None take the system's defaults (``system.tracking``)
+        d = system.tracking
+        control_rate = d.control_rate if control_rate is None else control_rate
+        settle_time = d.settle_time if settle_time is None else settle_time
+        Q = d.Q if Q is None else Q
+        R = d.R if R is None else R
+        Qf = d.Qf if Qf is None else Qf
+        interpolation = d.interpolation if interpolation is None else interpolation
+        substeps = d.substeps if substeps is None else substeps
+        divergence_limit = d.divergence_limit if divergence_limit is None else divergence_limit
         if not control_rate > 0:
             raise ValueError(f"control_rate must be positive, got {control_rate!r}")
         if not settle_time >= 0:

@@ -6,21 +6,15 @@ optimum ends at -pi, pi or 3pi: three homotopy classes, hence three experts.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 import models_xml
-from optimal_control.system import (
-    OCP,
-    Goal,
-    Sampling,
-    System,
-    Validation,
-    joint_state_map,
-    wrap_angle,
-)
+from optimal_control.system import OCP, Goal, ReportFigures, RLTask, Sampling, System, Validation
 
 GOAL_ANGLES = (-np.pi, np.pi, 3 * np.pi)
-SUCCESS_TOLERANCE = 0.1  # ||(wrap(theta_f - pi), omega_f)||_2, rad and rad/s
+SUCCESS_TOLERANCE = 0.1  # ||(wrap(theta_f - pi), omega_f)||_2, rad and rad/s (the default error)
 
 
 def dynamics(x, u):
@@ -38,18 +32,6 @@ def initial_guess(x0, goal: Goal, guess: str, n_knots: int):
     return np.stack([theta, omega], axis=1), np.zeros((n_knots - 1, 1)), tf
 
 
-def success_error(final_states):
-    x = np.atleast_2d(final_states)
-    return np.hypot(wrap_angle(x[:, 0] - np.pi), x[:, 1])
-
-
-def expert_labels(system: System, Z):
-    """The goal (final angle) each trajectory reaches: 0 for -pi, 1 for pi, 2 for 3pi."""
-    X, _, _ = system.unpack(Z)
-    theta_f = X[:, -1, 0]
-    return np.argmin(np.abs(theta_f[:, None] - np.asarray(GOAL_ANGLES)[None, :]), axis=1)
-
-
 def make_system() -> System:
     return System(
         name="pendulum",
@@ -59,15 +41,10 @@ def make_system() -> System:
         angle_states=(0,),
         dynamics=dynamics,
         ocp=OCP(
-            n_knots=25,
-            substeps=2,
             tf_bounds=(0.1, 15.0),
             u_lower=(-1.0,),
             u_upper=(1.0,),
-            x_lower=(-np.inf, -np.inf),
-            x_upper=(np.inf, np.inf),
             control_weights=(1.0,),
-            time_weight=1.0,
             goals=tuple(Goal(f"theta_f={a / np.pi:+.0f}pi", (float(a), 0.0)) for a in GOAL_ANGLES),
             initial_guess=initial_guess,
         ),
@@ -78,11 +55,10 @@ def make_system() -> System:
             train_n=1281,
             validation_n=1000,
         ),
-        mujoco=joint_state_map(nq=1),
-        validation=Validation(derivative_rtol=1e-6, openloop_horizon=5.0, openloop_tol=1e-6),
-        success_error=success_error,
+        validation=Validation(openloop_horizon=5.0),
         success_tolerance=SUCCESS_TOLERANCE,
-        expert_labels=expert_labels,
-        n_experts=3,
+        # reward weights of the same scale as the vehicle's (the authors')
+        rl_task=RLTask(state_weights=(0.1, 0.1), control_weights=(0.1,)),
+        figures=ReportFigures(final_state=0, final_scale=math.pi, final_label="θf / π"),
         description="hinge pendulum swing-up to any upright; 3 homotopy classes",
     )

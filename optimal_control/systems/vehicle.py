@@ -19,11 +19,11 @@ from __future__ import annotations
 import numpy as np
 
 import models_xml
-from optimal_control.system import OCP, Goal, MujocoMap, Sampling, System, Validation, wrap_angle
+from optimal_control.system import OCP, Goal, MujocoMap, RLTask, Sampling, System, Validation
 
 GOAL_HEADINGS = (-2 * np.pi, 0.0, 2 * np.pi)
 DIRECTIONS = ("forward", "backward")
-SUCCESS_TOLERANCE = 0.5  # ||(x, y, wrap(theta), v)_f||_2, the paper's criterion
+SUCCESS_TOLERANCE = 0.5  # ||(x, y, wrap(theta), v)_f||_2 (the default error), the paper's criterion
 
 
 def dynamics(x, u):
@@ -78,11 +78,6 @@ def _state_rate(qpos, qvel, qacc):
     return np.stack([qvel[..., 0], qvel[..., 1], w, vdot], axis=-1)
 
 
-def success_error(final_states):
-    x = np.atleast_2d(final_states)
-    return np.sqrt(x[:, 0] ** 2 + x[:, 1] ** 2 + wrap_angle(x[:, 2]) ** 2 + x[:, 3] ** 2)
-
-
 def expert_labels(system: System, Z):
     """2 * goal + direction: goal = final heading (-2pi, 0, 2pi); direction = 1 when v < 0 at
     the last knot before the goal (arriving backward). |v| there is >= 0.047 on all 120,009
@@ -91,6 +86,24 @@ def expert_labels(system: System, Z):
     heading = np.argmin(np.abs(X[:, -1, 2][:, None] - np.asarray(GOAL_HEADINGS)[None]), axis=1)
     backward = (X[:, -2, 3] < 0).astype(np.int64)
     return 2 * heading + backward
+
+
+def has_cusp(system: System, Z) -> np.ndarray:
+    """Whether v changes sign along each trajectory (|v| <= 1e-3 counts as no sign)."""
+    X, _, _ = system.unpack(np.nan_to_num(np.atleast_2d(Z)))
+    v = X[:, :, 3]
+    signs = np.where(np.abs(v) > 1e-3, np.sign(v), 0.0)
+    cusp = np.zeros(len(v), dtype=bool)
+    for i, row in enumerate(signs):
+        nz = row[row != 0]
+        cusp[i] = bool(len(nz) > 1 and np.any(nz[1:] != nz[:-1]))
+    return cusp
+
+
+def expert_cusp_labels(system: System, Z) -> np.ndarray:
+    """The labeling "expert+cusp": each expert class split by whether v changes sign along the
+    trajectory (a second discontinuity inside the vehicle's classes)."""
+    return 2 * expert_labels(system, Z) + has_cusp(system, Z)
 
 
 def make_system() -> System:
@@ -102,15 +115,12 @@ def make_system() -> System:
         angle_states=(2,),
         dynamics=dynamics,
         ocp=OCP(
-            n_knots=25,
-            substeps=2,
             tf_bounds=(0.1, 40.0),
             u_lower=(-1.0, -5.0),
             u_upper=(1.0, 5.0),
             x_lower=(-np.inf, -np.inf, -np.inf, -5.0),
             x_upper=(np.inf, np.inf, np.inf, 5.0),
             control_weights=(1.0, 1.0),
-            time_weight=1.0,
             goals=tuple(
                 Goal(f"theta_f={h / np.pi:+.0f}pi", (0.0, 0.0, float(h), 0.0))
                 for h in GOAL_HEADINGS
@@ -126,9 +136,18 @@ def make_system() -> System:
         ),
         mujoco=MujocoMap(_to_mujoco, _from_mujoco, _ctrl, _state_rate),
         validation=Validation(derivative_rtol=1e-2, openloop_horizon=6.0, openloop_tol=0.1),
-        success_error=success_error,
         success_tolerance=SUCCESS_TOLERANCE,
         expert_labels=expert_labels,
         n_experts=6,
+        labelings={"expert+cusp": expert_cusp_labels},
+        rl_task=RLTask(
+            state_weights=(0.1, 0.1, 0.05, 0.1),  # the authors'
+            control_weights=(0.1, 0.1),
+            regions={  # paper §IV
+                "small": ((5.0, 5.0, 0.0, 0.0), (10.0, 10.0, 0.0, 0.0)),
+                "medium": ((0.0, 5.0, 0.0, 0.0), (10.0, 10.0, 0.0, 0.0)),
+                "medhard": ((-10.0, 5.0, 0.0, 0.0), (10.0, 10.0, 0.0, 0.0)),
+            },
+        ),
         description="planar car to the origin, forward or backward; 6 homotopy classes",
     )

@@ -39,15 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from optimal_control.system import (
-    OCP,
-    Goal,
-    Sampling,
-    System,
-    Validation,
-    joint_state_map,
-    wrap_angle,
-)
+from optimal_control.system import OCP, Goal, Sampling, System
 
 # Physical parameters. They must equal cartpole.xml (tests/test_example_plugin.py checks it).
 CART_MASS = 1.0  # M, kg
@@ -118,19 +110,6 @@ def initial_guess(x0, goal: Goal, guess: str, n_knots: int):
     return X, np.zeros((n_knots - 1, 1)), tf
 
 
-def success_error(final_states):
-    """Distance of final states (n, 4) to the upright at rest at x = 0 (either upright)."""
-    x = np.atleast_2d(final_states)
-    return np.sqrt(x[:, 0] ** 2 + wrap_angle(x[:, 1] - np.pi) ** 2 + x[:, 2] ** 2 + x[:, 3] ** 2)
-
-
-def expert_labels(system: System, Z):
-    """Which upright each trajectory reaches: 0 for theta_f = -pi, 1 for +pi."""
-    X, _, _ = system.unpack(Z)
-    theta_f = X[:, -1, 1]
-    return np.argmin(np.abs(theta_f[:, None] - np.asarray(GOAL_ANGLES)[None, :]), axis=1)
-
-
 def make_system() -> System:
     """The entry point (``trajmoe.systems``: ``cartpole = "trajmoe_cartpole:make_system"``)."""
     return System(
@@ -141,15 +120,12 @@ def make_system() -> System:
         angle_states=(1,),
         dynamics=dynamics,
         ocp=OCP(
-            n_knots=25,
-            substeps=2,
             tf_bounds=(0.5, 10.0),
             u_lower=(-FORCE_MAX,),
             u_upper=(FORCE_MAX,),
             x_lower=(-TRACK, -np.inf, -np.inf, -np.inf),
             x_upper=(TRACK, np.inf, np.inf, np.inf),
             control_weights=(EFFORT_WEIGHT,),
-            time_weight=1.0,
             goals=tuple(
                 Goal(f"theta_f={a / np.pi:+.0f}pi", (0.0, float(a), 0.0, 0.0)) for a in GOAL_ANGLES
             ),
@@ -163,18 +139,17 @@ def make_system() -> System:
             train_n=10_000,
             validation_n=1_000,
         ),
-        # the OCP state is (qpos, qvel) = (x, theta, xdot, thetadot) and ctrl is the force
-        mujoco=joint_state_map(nq=2),
+        # derived: the OCP state is (qpos, qvel) = (x, theta, xdot, thetadot) and ctrl is the
+        # force, so the MuJoCo map is joint_state_map(nq=2); the success error is the distance to
+        # the nearest goal with theta wrapped; the expert label the goal the final knot reaches;
+        # 25 knots, 2 RK4 substeps. The validation tolerances are the defaults too:
         # Measured (trajmoe validate-system): xdot agrees to 2e-15 relative
         # (1.9e-15 at 2000 samples in the box; 2.4e-15 at 20000 in |x| <= 2, any theta,
         # |xdot| <= 5, |thetadot| <= 15); the 3 s open loop (CasADi RK4 at 2 ms vs mj_step, RK4
         # at 2 ms) to 2e-14 (1.3e-9 after 10 s of near-bang-bang full force from the wide box).
         # 1e-6 keeps 8 orders of margin, yet a pole mass off by 1e-6 relative moves the 3 s open
         # loop by 6e-5 (off by 1e-8: 6e-7).
-        validation=Validation(derivative_rtol=1e-6, openloop_horizon=3.0, openloop_tol=1e-6),
-        success_error=success_error,
+        # (Validation(derivative_rtol=1e-6, openloop_horizon=3.0, openloop_tol=1e-6)).
         success_tolerance=SUCCESS_TOLERANCE,
-        expert_labels=expert_labels,
-        n_experts=2,
         description="cart-pole swing-up to either upright (example plugin); 2 homotopy classes",
     )
