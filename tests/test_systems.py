@@ -279,3 +279,32 @@ def test_validate_exits_1_outside_tolerance(tmp_path, cli):
     res = cli("validate-system", f"{f}:make_system")
     assert res.returncode == 1, res.stdout + res.stderr
     assert "FAIL" in res.stdout and "max relative error" in res.stdout
+
+
+def test_registry_loads_only_the_requested_plugin(tmp_path, cli):
+    """An installed plugin whose import leaves a mark: `generate pendulum` never imports it,
+    `trajmoe systems` does (and lists it)."""
+    dist = tmp_path / "markplugin-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: markplugin\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[trajmoe.systems]\nmarked = markplugin_mod:make\n")
+    mark = tmp_path / "imported"
+    (tmp_path / "markplugin_mod.py").write_text(textwrap.dedent(f"""
+        import dataclasses
+        open({str(mark)!r}, "a").write("x")
+        def make():
+            from optimal_control.systems.pendulum import make_system
+            return dataclasses.replace(make_system(), name="marked")
+    """))
+    env = {"PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    res = cli("generate", "pendulum", "--split", "validation", "--n", 2, "--out",
+              tmp_path / "ds", "--no-codegen", "--quiet", env=env)
+    assert res.returncode == 0, res.stderr
+    assert not mark.exists()
+    res = cli("systems", "--json", env=env)
+    assert res.returncode == 0 and mark.read_text() == "x"  # imported once
+    assert {r["name"]: r["healthy"] for r in json.loads(res.stdout)}["marked"]
+
+
+def test_get_system_builds_once_per_process():
+    assert get_system("pendulum") is get_system("pendulum")
