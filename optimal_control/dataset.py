@@ -183,6 +183,30 @@ def content_hash(manifest: dict) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
+PARTS = {"ocp": "OCP settings", "dynamics": "planning model", "mjcf": "MJCF model"}
+
+
+def changed_parts(recorded: dict, system) -> list[str]:
+    """What of ``system`` differs from the one ``recorded`` (a manifest or run.json) was made
+    with: names from ``PARTS``. Records written before the parts were stored know only the OCP
+    settings (their ``settings_hash``); only those are compared."""
+    now = system.settings_parts()
+    parts = recorded.get("settings_parts")
+    if not isinstance(parts, dict):
+        return [] if recorded.get("settings_hash") == now["ocp"] else [PARTS["ocp"]]
+    return [PARTS.get(k, k) for k in sorted(parts) if parts[k] != now.get(k)]
+
+
+def check_same_system(what: str, recorded: dict, system) -> None:
+    """One-line DatasetError naming what changed when ``system`` is not the recorded one."""
+    changed = changed_parts(recorded, system)
+    if changed:
+        noun = "settings" if PARTS["ocp"] in changed else "dynamics"
+        raise DatasetError(f"{what} was generated with other {noun} of system {system.name!r} "
+                           f"({', '.join(changed)} changed); regenerate it or use --out "
+                           "elsewhere")
+
+
 def read_manifest(directory: str) -> dict:
     path = os.path.join(directory, MANIFEST)
     if os.path.isfile(directory):
@@ -223,7 +247,7 @@ def load_dataset(directory: str, *, verify: bool = True, system=None) -> Dataset
     """Load a dataset directory; checksums (and the system's OCP settings hash) verified.
 
     ``system``: a System to use instead of resolving ``manifest['system_spec']`` through the
-    registry; its ``settings_hash()`` must equal the manifest's.
+    registry. The system must be the one the dataset was made with (``check_same_system``).
     """
     directory = os.fspath(directory)
     manifest = read_manifest(directory)
@@ -235,11 +259,7 @@ def load_dataset(directory: str, *, verify: bool = True, system=None) -> Dataset
         except TrajmoeError as exc:
             raise DatasetError(f"dataset {directory!r} needs system "
                                f"{manifest['system']!r}: {exc}") from None
-    if system.settings_hash() != manifest["settings_hash"]:
-        raise DatasetError(
-            f"dataset {directory!r} was generated with OCP settings {manifest['settings_hash']} "
-            f"but system {system.name!r} now has {system.settings_hash()}; regenerate it"
-        )
+    check_same_system(f"dataset {directory!r}", manifest, system)
     parts: dict[str, list] = {}
     expected_first = 0
     for entry in manifest["shards"]:

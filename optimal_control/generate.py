@@ -41,7 +41,7 @@ def default_shard_size(n: int) -> int:
 
 def _versions() -> dict:
     out = {"python": platform.python_version()}
-    for pkg in ("trajmoe", "casadi", "numpy", "scipy", "pyarrow", "scikit-learn"):
+    for pkg in ("trajmoe", "casadi", "mujoco", "numpy", "scipy", "pyarrow", "scikit-learn"):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -116,6 +116,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     n_shards = math.ceil(n / shard_size)
     config = {
         "system": system.name, "system_spec": spec, "settings_hash": system.settings_hash(),
+        "settings_parts": system.settings_parts(),
         "split": split, "n": n, "seed": int(seed),
         "generator": {"neighbours": int(neighbours), "max_sweeps": int(max_sweeps),
                       "shard_size": shard_size, "improve_rtol": solve.IMPROVE_RTOL,
@@ -134,6 +135,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     run_path = os.path.join(work, "run.json")
     if os.path.exists(os.path.join(out, ds_mod.MANIFEST)):
         manifest = ds_mod.read_manifest(out)
+        if manifest.get("system") == system.name:
+            ds_mod.check_same_system(f"dataset {out!r}", manifest, system)
         if _same(manifest, config):
             shutil.rmtree(work, ignore_errors=True)  # a kill between manifest and cleanup
             return ds_mod.load_dataset(out, system=system)
@@ -150,6 +153,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         except (OSError, ValueError) as exc:
             raise DatasetError(f"{run_path} is corrupted ({exc}); delete {out!r} and rerun "
                                "the command") from None
+        if previous.get("system") == system.name:
+            ds_mod.check_same_system(f"the unfinished run in {out!r}", previous, system)
         if not _same(previous, config):
             raise DatasetError(
                 f"{out!r} holds an unfinished run of something else ({previous['system']} "
@@ -251,7 +256,8 @@ class _Plan:
 
 
 def _same(a: dict, b: dict) -> bool:
-    keys = ("system", "settings_hash", "split", "n", "seed", "generator")
+    """Same request (the system itself is compared by ``dataset.check_same_system``)."""
+    keys = ("system", "split", "n", "seed", "generator")
     return all(a.get(k) == b.get(k) for k in keys)
 
 

@@ -372,7 +372,13 @@ class System:
         return np.asarray(fm(x.T, u.T)).T
 
     # -- MuJoCo ------------------------------------------------------------------------------
+    @property
+    def mjcf_path(self) -> str | None:
+        """The MJCF file's path, or None when ``mjcf`` is the XML itself."""
+        return None if _looks_like_xml(self.mjcf) else self.mjcf
+
     def mjcf_xml(self) -> str:
+        """The MJCF text (of the file only: compile from ``mjcf_path`` to resolve includes)."""
         if _looks_like_xml(self.mjcf):
             return self.mjcf
         with open(self.mjcf, encoding="utf-8") as fh:
@@ -492,9 +498,29 @@ class System:
             },
         }
 
+    def settings_parts(self) -> dict[str, str]:
+        """Hashes of everything a dataset's solutions depend on, by part (cached):
+
+        - ``ocp``: ``settings()`` (the OCP numbers and the sampling box; this alone was the
+          settings hash of datasets written before the parts were recorded);
+        - ``dynamics``: the planning model, CasADi's exact serialisation of f(x, u);
+        - ``mjcf``: the compiled MuJoCo model (``model_fingerprint``).
+        """
+        if "parts" not in self._cache:
+            import casadi as ca
+
+            x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
+            f = ca.Function("f", [x, u], [self.dynamics_function()(x, u)])
+            self._cache["parts"] = {
+                "ocp": _digest(json.dumps(self.settings(), sort_keys=True).encode()),
+                "dynamics": _digest(f.serialize().encode()),
+                "mjcf": model_fingerprint(self.model()),
+            }
+        return dict(self._cache["parts"])
+
     def settings_hash(self) -> str:
-        blob = json.dumps(self.settings(), sort_keys=True).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        """One hash of ``settings_parts()``: equal hashes, equal problems and models."""
+        return _digest(json.dumps(self.settings_parts(), sort_keys=True).encode())
 
 
 def rk4(f, x, u, h, substeps: int = 1):
@@ -537,6 +563,34 @@ def nearest_goal_labels(system: System, Z: Array) -> Array:
     targets, mask = goal_arrays(system)
     d = X[:, -1, None, :] - targets[None]
     return np.argmin(np.sum((d * mask) ** 2, axis=2), axis=1).astype(np.int64)
+
+
+#: compiled-model arrays that shape the physics (prefixes); visual ones are left out
+_PHYSICS_PREFIXES = ("body_", "jnt_", "dof_", "geom_", "site_", "actuator_", "tendon_", "wrap_",
+                     "eq_", "pair_", "exclude_", "mesh_", "hfield_")
+_VISUAL_SUFFIXES = ("rgba", "matid", "group", "bodyid_user")
+
+
+def model_fingerprint(model) -> str:
+    """Hash of a compiled ``mujoco.MjModel``'s physics: every numeric array of bodies, joints,
+    dofs, geoms, sites, actuators, tendons, equalities, contact pairs and meshes, and every
+    physics option. What the compiler resolved is covered (includes, defaults, inertias
+    computed from geoms), while file layout, comments and colours are not."""
+    h = hashlib.sha256()
+    for name in sorted(dir(model)):
+        if name.startswith(_PHYSICS_PREFIXES) and not name.endswith(_VISUAL_SUFFIXES):
+            v = getattr(model, name)
+            if isinstance(v, np.ndarray) and v.dtype.kind in "biuf":
+                h.update(name.encode() + np.ascontiguousarray(v).tobytes())
+    for name in sorted(dir(model.opt)):
+        v = getattr(model.opt, name)
+        if not name.startswith("_") and isinstance(v, (int, float, np.ndarray)):
+            h.update(name.encode() + np.ascontiguousarray(v, dtype=float).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _digest(blob: bytes) -> str:
+    return hashlib.sha256(blob).hexdigest()[:16]
 
 
 def headless_gl() -> None:

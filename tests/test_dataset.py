@@ -121,9 +121,9 @@ def test_settings_mismatch_is_an_error(reference, tmp_path):
     d = tmp_path / "other"
     shutil.copytree(reference.directory, d)
     m = json.loads((d / "manifest.json").read_text())
-    m["settings_hash"] = "0" * 16
+    m["settings_parts"]["ocp"] = "0" * 16
     (d / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(DatasetError, match="OCP settings"):
+    with pytest.raises(DatasetError, match=r"\(OCP settings changed\)"):
         load_dataset(d)
 
 

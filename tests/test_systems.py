@@ -308,3 +308,34 @@ def test_registry_loads_only_the_requested_plugin(tmp_path, cli):
 
 def test_get_system_builds_once_per_process():
     assert get_system("pendulum") is get_system("pendulum")
+
+
+def test_dm_control_environment_of_an_mjcf_with_relative_includes(tmp_path):
+    """The MJCF is compiled from its path, so includes resolve beside the file."""
+    import dataclasses
+
+    from tests.minimal_system import make_system
+
+    (tmp_path / "common").mkdir()
+    (tmp_path / "common" / "options.xml").write_text(
+        '<mujoco><option timestep="0.01" integrator="RK4"/></mujoco>')
+    (tmp_path / "common" / "arm.xml").write_text(textwrap.dedent("""
+        <mujoco><body name="arm">
+          <joint name="hinge" type="hinge" axis="0 1 0"/>
+          <inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/>
+        </body></mujoco>"""))
+    path = tmp_path / "hinge.xml"
+    path.write_text(textwrap.dedent("""
+        <mujoco model="hinge">
+          <include file="common/options.xml"/>
+          <worldbody><include file="common/arm.xml"/></worldbody>
+          <actuator><motor joint="hinge" ctrlrange="-1 1" ctrllimited="true"/></actuator>
+        </mujoco>"""))
+    s = dataclasses.replace(make_system(), mjcf=str(path), _cache={})
+    env = environment(s, random=0, control_timestep=0.02)
+    x0 = env.reset().observation["state"]
+    x1 = env.step(np.array([1.0])).observation["state"]
+    # one 20 ms step of theta'' = 1 from x0 (exact for RK4 on a double integrator)
+    np.testing.assert_allclose(x1, [x0[0] + 0.02 * x0[1] + 0.0002, x0[1] + 0.02], atol=1e-12)
+    # the same model as the self-contained string, by the compiled-model hash
+    assert s.settings_parts()["mjcf"] == make_system().settings_parts()["mjcf"]

@@ -41,7 +41,12 @@ class SystemPhysics(dm_mujoco.Physics):
 
 
 def make_physics(system: System) -> SystemPhysics:
-    physics = SystemPhysics.from_xml_string(system.mjcf_xml())
+    """The System's MJCF compiled by dm_control: from its path when it has one (so relative
+    includes and assets resolve beside the file), else from the XML string."""
+    if system.mjcf_path is not None:
+        physics = SystemPhysics.from_xml_path(system.mjcf_path)
+    else:
+        physics = SystemPhysics.from_xml_string(system.mjcf)
     physics.system = system
     return physics
 
