@@ -110,6 +110,8 @@ def cmd_validate(args) -> int:
               f"{report.openloop_horizon:g} s: max final-state discrepancy "
               f"{report.openloop_max_final_error:.3g} (tolerance {report.openloop_tol:g})  "
               f"{mark[report.openloop_ok]}")
+        for note in report.openloop_limits:
+            print(f"      {note}")
         for name, extra in report.extra.items():
             if name == "oracle":
                 print(f"  oracle, exact OCP solutions of {extra['n']} seeded validation states "

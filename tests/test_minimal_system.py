@@ -87,3 +87,27 @@ def test_minimal_plugin_generate_train_evaluate(tmp_path, cli):
     assert report["system"] == "hinge" and report["n"] == 10
     assert report["oracle_success"] == 10  # the exact solutions, tracked in MuJoCo
     assert 0 <= report["success"] <= 10 and np.isfinite(report["validation_error"])
+
+
+def test_system_settings_reach_the_solver_and_the_tracker():
+    import dataclasses
+
+    from optimal_control.ocp import Transcription
+    from optimal_control.system import TrackingSettings
+    from tracking import Tracker
+
+    s = get_system(MINIMAL)
+    capped = dataclasses.replace(s, ocp=dataclasses.replace(
+        s.ocp, ipopt_options={"ipopt.max_iter": 2}, n_knots=9, substeps=3), _cache={})
+    r = Transcription(capped).solve_cold(np.array([0.1, 0.0]), 1, "default")
+    assert r.status == "Maximum_Iterations_Exceeded" and r.iterations == 2
+    assert Transcription(s).solve_cold(np.array([0.1, 0.0]), 1, "default").converged
+    assert capped.trajectory_dim == 9 * 2 + 8 + 1
+    assert capped.settings()["ocp"]["ipopt_options"] == {"ipopt.max_iter": 2}
+    assert "ipopt_options" not in s.settings()["ocp"]  # older hashes stay valid
+    assert capped.settings_parts()["ocp"] != s.settings_parts()["ocp"]
+    slow = dataclasses.replace(s, tracking=TrackingSettings(control_rate=25.0, settle_time=0.5))
+    t = Tracker(slow)
+    assert (t.control_period, t.settle_time) == (0.04, 0.5)
+    assert Tracker(slow, control_rate=50.0).control_period == 0.02  # an argument wins
+    assert Tracker(s).control_period == 0.02 and Tracker(s).settle_time == 2.0

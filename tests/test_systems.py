@@ -339,3 +339,26 @@ def test_dm_control_environment_of_an_mjcf_with_relative_includes(tmp_path):
     np.testing.assert_allclose(x1, [x0[0] + 0.02 * x0[1] + 0.0002, x0[1] + 0.02], atol=1e-12)
     # the same model as the self-contained string, by the compiled-model hash
     assert s.settings_parts()["mjcf"] == make_system().settings_parts()["mjcf"]
+
+
+def test_openloop_check_stops_at_joint_limits_and_state_bounds():
+    """A hinge limited to |q| <= 0.6 in its MJCF: the open loop stops before the limit (where
+    MuJoCo's limit force would part it from the planning model) and says so."""
+    import dataclasses
+
+    from tests.minimal_system import MJCF, make_system
+    from tracking.physics_check import openloop_runs
+
+    limited = MJCF.replace('type="hinge"', 'type="hinge" limited="true" range="-34 34"')
+    s = dataclasses.replace(make_system(), mjcf=limited, _cache={})
+    runs = openloop_runs(s, n_sequences=3)
+    limits = {"joint 'hinge' reached its MJCF limit " + v for v in ("0.593412", "-0.593412")}
+    assert all(r.limit in limits for r in runs), runs  # 34 degrees
+    assert all(0 < r.stopped_at < 3.0 and r.error < 1e-12 for r in runs)
+    report = validate_system(s, oracle=0)
+    assert report.passed and len(report.openloop_limits) == 3
+    assert "stopped at" in report.openloop_limits[0]
+    bounded = dataclasses.replace(make_system(), ocp=dataclasses.replace(
+        make_system().ocp, x_lower=(-np.inf, -0.3), x_upper=(np.inf, 0.3)), _cache={})
+    assert {r.limit for r in openloop_runs(bounded, n_sequences=3)} <= {
+        "state 'qdot' reached its OCP bound 0.3", "state 'qdot' reached its OCP bound -0.3"}

@@ -4,7 +4,8 @@ Four checks (``trajmoe validate-system``):
   (a) the MJCF compiles and its sizes agree with the spec;
   (b) at seeded random (x, u) in the system's box, the CasADi xdot against MuJoCo's (from
       ``mj_forward``; the map's ``state_rate`` turns qacc into the OCP state's derivative);
-  (c) open loop: one smooth control sequence, integrated by both over the system's horizon;
+  (c) open loop: one smooth control sequence, integrated by both over the system's horizon
+      (a sequence stops before an OCP state bound or an MJCF joint limit, and says so);
   (d) oracle (``report.extra["oracle"]``): the OCP solved exactly (every cold start of
       ``system.ocp.starts``, the cheapest converged solve kept) at the first n seeded validation
       initial states, each solution tracked by the default ``Tracker`` in MuJoCo. Solves that
@@ -41,6 +42,7 @@ class PhysicsReport:
     openloop_max_final_error: float
     openloop_tol: float
     openloop_per_sequence: list[float] = field(default_factory=list)
+    openloop_limits: list[str] = field(default_factory=list)  # sequences stopped at a limit
     extra: dict = field(default_factory=dict)
 
     @property
@@ -115,9 +117,44 @@ def state_difference(system: System, a: np.ndarray, b: np.ndarray) -> np.ndarray
     return d
 
 
-def openloop_errors(system: System, n_sequences: int = 5, seed: int = 0) -> list[float]:
-    """Final-state discrepancy (inf-norm, angles wrapped) of MuJoCo vs the planning model under
-    the same smooth control sequence, one per sequence; controls held per physics step."""
+@dataclass
+class OpenLoopRun:
+    """One open-loop sequence: the final-state discrepancy, and where it stopped early when
+    the state reached an OCP state bound or an MJCF joint limit (None: the whole horizon)."""
+
+    error: float
+    stopped_at: float | None = None
+    limit: str | None = None
+
+
+_SCALAR_JOINTS = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+
+
+def _limit_reached(system: System, model, qpos, qvel) -> str | None:
+    """Which OCP state bound or MJCF joint limit the state has reached, if any."""
+    x = np.asarray(system.mujoco.from_mujoco(qpos, qvel), float)
+    o = system.ocp
+    for i, name in enumerate(system.state_names):
+        if x[i] <= o.x_lower[i] or x[i] >= o.x_upper[i]:
+            bound = o.x_lower[i] if x[i] <= o.x_lower[i] else o.x_upper[i]
+            return f"state {name!r} reached its OCP bound {bound:g}"
+    for j in np.flatnonzero(model.jnt_limited):
+        if int(model.jnt_type[j]) not in _SCALAR_JOINTS:
+            continue
+        q = qpos[model.jnt_qposadr[j]]
+        lo, hi = model.jnt_range[j]
+        margin = model.jnt_margin[j]
+        if q <= lo + margin or q >= hi - margin:
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+            return f"joint {name!r} reached its MJCF limit {lo if q <= lo + margin else hi:g}"
+    return None
+
+
+def openloop_runs(system: System, n_sequences: int = 5, seed: int = 0) -> list[OpenLoopRun]:
+    """MuJoCo vs the planning model under the same smooth control sequence (controls held per
+    physics step), one run per sequence. A sequence stops before the first state that reaches
+    an OCP state bound or a joint limit (where a limit force would act that the planning model
+    does not have) and is compared there; the run names the limit."""
     model = system.model()
     data = mujoco.MjData(model)
     h = float(model.opt.timestep)
@@ -126,24 +163,37 @@ def openloop_errors(system: System, n_sequences: int = 5, seed: int = 0) -> list
     step = _rk4_step(system, h).mapaccum(steps)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 12]))
     x0s = system.parameters("validation", n=n_sequences, seed=seed)
-    errors = []
+    runs = []
     for x0 in x0s:
         U = smooth_controls(system, times, rng)
-        x_cas = np.asarray(step(x0, U.T))[:, -1]
+        x_cas = np.concatenate([np.asarray(x0, float)[:, None], np.asarray(step(x0, U.T))], 1)
         mujoco.mj_resetData(model, data)
         qpos, qvel = system.mujoco.to_mujoco(x0, U[0])
         data.qpos[:], data.qvel[:] = qpos, qvel
         mujoco.mj_forward(model, data)
+        done, limit = steps, None
+        last = data.qpos.copy(), data.qvel.copy()
         for k in range(steps):
             x = system.mujoco.from_mujoco(data.qpos, data.qvel)
             data.ctrl[:] = system.mujoco.ctrl(x, U[k])
             mujoco.mj_step(model, data)
-        x_mj = system.mujoco.from_mujoco(data.qpos.copy(), data.qvel.copy())
+            limit = _limit_reached(system, model, data.qpos, data.qvel)
+            if limit is not None:
+                done = k  # compare at the last state before the limit
+                break
+            last = data.qpos.copy(), data.qvel.copy()
+        x_mj = np.asarray(system.mujoco.from_mujoco(*last), float)
         if not np.all(np.isfinite(x_mj)):
-            errors.append(float("inf"))
+            runs.append(OpenLoopRun(float("inf")))
             continue
-        errors.append(float(np.abs(state_difference(system, x_mj, x_cas)).max()))
-    return errors
+        err = float(np.abs(state_difference(system, x_mj, x_cas[:, done])).max())
+        runs.append(OpenLoopRun(err, None if limit is None else done * h, limit))
+    return runs
+
+
+def openloop_errors(system: System, n_sequences: int = 5, seed: int = 0) -> list[float]:
+    """Final-state discrepancy (inf-norm, angles wrapped) per sequence (``openloop_runs``)."""
+    return [r.error for r in openloop_runs(system, n_sequences, seed)]
 
 
 def exact_solutions(system: System, P: np.ndarray, transcription=None):
@@ -236,7 +286,8 @@ def validate_system(system: System, *, n: int = 1000, n_sequences: int = 5,
     the spec (check (a))."""
     check_system(system)
     model = system.model()
-    ol = openloop_errors(system, n_sequences=n_sequences, seed=seed)
+    runs = openloop_runs(system, n_sequences=n_sequences, seed=seed)
+    ol = [r.error for r in runs]
     extra = {}
     if oracle > 0:
         extra["oracle"] = oracle_check(system, n=oracle, seed=seed, workers=workers)
@@ -254,5 +305,7 @@ def validate_system(system: System, *, n: int = 1000, n_sequences: int = 5,
         openloop_max_final_error=max(ol),
         openloop_tol=system.validation.openloop_tol,
         openloop_per_sequence=ol,
+        openloop_limits=[f"sequence {i + 1} stopped at {r.stopped_at:.3g} s: {r.limit} "
+                         "(compared there)" for i, r in enumerate(runs) if r.limit is not None],
         extra=extra,
     )

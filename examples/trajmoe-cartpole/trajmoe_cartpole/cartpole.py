@@ -145,10 +145,10 @@ def make_system() -> System:
         # 25 knots, 2 RK4 substeps. The validation tolerances are the defaults too:
         # Measured (trajmoe validate-system): xdot agrees to 2e-15 relative
         # (1.9e-15 at 2000 samples in the box; 2.4e-15 at 20000 in |x| <= 2, any theta,
-        # |xdot| <= 5, |thetadot| <= 15); the 3 s open loop (CasADi RK4 at 2 ms vs mj_step, RK4
-        # at 2 ms) to 2e-14 (1.3e-9 after 10 s of near-bang-bang full force from the wide box).
-        # 1e-6 keeps 8 orders of margin, yet a pole mass off by 1e-6 relative moves the 3 s open
-        # loop by 6e-5 (off by 1e-8: 6e-7).
+        # |xdot| <= 5, |thetadot| <= 15); the open loop (CasADi RK4 at 2 ms vs mj_step, RK4 at
+        # 2 ms; each sequence stops where the cart reaches the track bound |x| = 2, after 0.5 to
+        # 1.3 s of the 3 s) to 1.6e-15. 1e-6 keeps 9 orders of margin, yet every mass off by
+        # 1e-6 relative moves the open loop by 5.6e-6 (off by 1e-8: 5.6e-8).
         # (Validation(derivative_rtol=1e-6, openloop_horizon=3.0, openloop_tol=1e-6)).
         success_tolerance=SUCCESS_TOLERANCE,
         description="cart-pole swing-up to either upright (example plugin); 2 homotopy classes",
