@@ -128,6 +128,9 @@ def format_info(i: dict) -> str:
         limit = (f", at most {i['per_class']} neighbours per expert class" if i.get("per_class")
                  else "")
         lines.append(f"  solves     {i['cold_solves']} cold, {i['warm_solves']} warm{limit}")
+    if i.get("nan_warnings"):
+        lines.append(f"  NaN        {i['nan_warnings']} CasADi 'NaN detected' warnings of failed "
+                     "evaluations (counted, not printed)")
     if "audit" in i:
         a = i["audit"]
         lines.append(f"  audit      {a['optimal']}/{a['checked']} samples globally optimal "

@@ -177,12 +177,17 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
             if fname.startswith(".tmp-"):
                 os.unlink(os.path.join(root, fname))
 
+    clock = _Clock(work)  # before the compiler: the wall time includes it
     library = None
     if jit:
         from optimal_control.ocp import compile_library
 
-        library = compile_library(system)
-    clock = _Clock(work)
+        def announce():
+            if progress:
+                print(f"compiling the NLP of {system.name!r} with gcc (about a minute, once per "
+                      "machine)…", file=sys.stderr, flush=True)
+
+        library = compile_library(system, on_compile=announce)
     shards = [np.arange(s * shard_size, min(n, (s + 1) * shard_size)) for s in range(n_shards)]
     subset = solve.cold_subset(n, cold_fraction, seed)
     plan = _Plan(subset, fill_neighbours, partial, per_class)
@@ -192,6 +197,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         phase = 0
         sweeps = []
         fill_summary = None
+        nan_warnings = 0
         while True:
             summary_path = os.path.join(work, f"phase-{phase:02d}.json")
             pdir = os.path.join(work, f"phase-{phase:02d}")
@@ -207,6 +213,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
                 atomic_write_json(summary_path, summary)
                 state = None
             kind = plan.kind(phase)
+            nan_warnings += int(summary.get("nan_warnings_this_session", 0))
             if kind == "sweep":
                 sweeps.append(summary)
             elif kind == "fill":
@@ -222,7 +229,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         cold = _load_phase(os.path.join(work, "phase-00"), shards, ("converged",))
         manifest = _finalize(out, system, config, P, shards, state, sweeps, clock, backend,
                              be.workers, library, int(cold["converged"].sum()),
-                             int(subset.sum()), fill_summary)
+                             int(subset.sum()), fill_summary, nan_warnings)
     shutil.rmtree(work, ignore_errors=True)
     del manifest
     return ds_mod.load_dataset(out, system=system)
@@ -342,9 +349,10 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
                                                             plan.per_class)}
         desc = f"sweep {phase - (1 if plan.partial else 0)}"
     bar = _Progress(progress, int(counted.sum()), desc, initial=done_rows)
-    failed = improved = solves = 0
+    failed = improved = solves = nan_warnings = 0
     t0 = time.time()
     for res in be.imap_unordered(solve.run_task, tasks()):
+        nan_warnings += int(res.get("nan_warnings", 0))
         s = int(res["index"][0]) // len(shards[0])
         cols = {"index": res["index"], **{key: res[key] for key in STATE_KEYS}}
         write_arrays(_shard_path(pdir, s), cols)
@@ -367,7 +375,8 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
     unsolved = ~st["converged"] & (plan.subset if kind == "cold" else True)
     summary = {"phase": phase, "kind": kind, "failed": int(unsolved.sum()),
                "improved": int(st["changed"].sum()) if kind == "sweep" else None,
-               "solves_this_session": solves, "session_s": time.time() - t0}
+               "solves_this_session": solves, "session_s": time.time() - t0,
+               "nan_warnings_this_session": nan_warnings}
     if phase > 0:
         summary["warm_solves_total"] = int(st["n_warm"].sum())
     if kind == "sweep":
@@ -380,7 +389,7 @@ def _plain(opts: dict) -> dict:
 
 
 def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, workers, library,
-              cold_converged, cold_samples, fill_summary):
+              cold_converged, cold_samples, fill_summary, nan_warnings):
     conv = state["converged"].astype(bool)
     Z = state["z"]
     labels = np.full(len(P), -1, dtype=np.int64)
@@ -428,6 +437,9 @@ def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, wor
             "starts_per_sample": len(system.ocp.starts),
             "cold_solves": int((state["start_status"] != solve.NOT_TRIED).sum()),
             "warm_solves": int(state["n_warm"].sum()),
+            # CasADi "NaN detected" warnings, counted instead of printed (by the session that
+            # completed each phase)
+            "nan_warnings": nan_warnings,
         },
         "phases": ["cold"] + (["fill"] if fill_summary is not None else [])
         + ["sweep"] * len(sweeps),

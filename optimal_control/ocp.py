@@ -192,12 +192,14 @@ def cache_dir() -> str:
         os.path.expanduser("~"), ".cache", "trajmoe", "codegen")
 
 
-def compile_library(system: System, directory: str | None = None, flags=("-O1",)) -> str | None:
+def compile_library(system: System, directory: str | None = None, flags=("-O1",),
+                    on_compile=None) -> str | None:
     """Generate C code for the NLP functions of ``system`` and compile it with gcc (once per
     machine: the shared library is cached under ``directory`` by the hash of its source).
 
     Returns the library path, or None when no working compiler is available (callers then
-    fall back to CasADi's interpreted functions, which are ~1.5-2x slower).
+    fall back to CasADi's interpreted functions, which are ~1.5-2x slower). ``on_compile()`` is
+    called before gcc runs (not when the library is cached).
     """
     import hashlib
     import shutil
@@ -224,6 +226,8 @@ def compile_library(system: System, directory: str | None = None, flags=("-O1",)
         if os.path.exists(lib):
             return lib
         out = os.path.join(tmp, "nlp.so")
+        if on_compile is not None:
+            on_compile()
         try:
             subprocess.run(["gcc", "-fPIC", "-shared", *flags, src, "-o", out, "-lm"],
                            check=True, capture_output=True, timeout=600)

@@ -26,7 +26,10 @@ runs in a local process or on a Ray worker.
 from __future__ import annotations
 
 import collections
+import contextlib
 import os
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -88,14 +91,44 @@ def _empty_state(n: int, tr, n_starts: int) -> dict:
 
 
 def run_task(task: dict) -> dict:
-    """Execute one (phase, shard) task. Pure: the result depends only on the task's contents."""
+    """Execute one (phase, shard) task. Pure: the result depends only on the task's contents.
+
+    ``nan_warnings`` in the result counts CasADi's "... failed: NaN detected ..." lines of the
+    task's solves (counted, not printed: a hard OCP writes hundreds)."""
     tr = worker_transcription(task["spec"], task.get("library"))
     kind = task.get("kind", "cold" if task["phase"] == 0 else "sweep")
-    if kind == "cold":
-        return _run_cold(tr, task)
-    if kind == "fill":
-        return _run_fill(tr, task)
-    return _run_sweep(tr, task)
+    run = {"cold": _run_cold, "fill": _run_fill}.get(kind, _run_sweep)
+    with counted_nan_warnings() as count:
+        result = run(tr, task)
+    result["nan_warnings"] = count[0]
+    return result
+
+
+@contextlib.contextmanager
+def counted_nan_warnings():
+    """Count CasADi's NaN-evaluation warnings instead of printing them; yields [count].
+
+    CasADi's C++ core writes them to file descriptor 2 directly (not through ``sys.stderr``),
+    so the descriptor itself is pointed at a temporary file meanwhile; every other line is
+    passed on to stderr afterwards."""
+    count = [0]
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield count
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            for line in tmp.read().decode(errors="replace").splitlines(keepends=True):
+                if "NaN detected" in line:
+                    count[0] += 1
+                else:
+                    sys.stderr.write(line)
+            sys.stderr.flush()
 
 
 def _run_cold(tr, task: dict) -> dict:

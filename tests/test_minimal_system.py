@@ -111,3 +111,25 @@ def test_system_settings_reach_the_solver_and_the_tracker():
     assert (t.control_period, t.settle_time) == (0.04, 0.5)
     assert Tracker(slow, control_rate=50.0).control_period == 0.02  # an argument wins
     assert Tracker(s).control_period == 0.02 and Tracker(s).settle_time == 2.0
+
+
+def test_nan_warnings_are_counted_not_printed(tmp_path, cli):
+    """Dynamics that are NaN for q < -0.3 (sqrt of a negative number): CasADi's warnings are
+    counted in the summary and the manifest, and none reaches stderr."""
+    plugin = tmp_path / "nanhinge.py"
+    plugin.write_text(
+        "import dataclasses\n"
+        "import casadi as ca\n"
+        f"from tests.minimal_system import make_system as _make\n"
+        "def make_system():\n"
+        "    return dataclasses.replace(_make(), name='nanhinge', dynamics=lambda x, u: "
+        "ca.vertcat(x[1], u[0] + 1e-6 * ca.sqrt(x[0] + 0.3)), _cache={})\n")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {"PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    res = cli("generate", plugin, "--split", "validation", "--n", 6, "--out", tmp_path / "ds",
+              "--no-codegen", "--max-sweeps", 0, env=env)
+    assert res.returncode == 0, res.stderr
+    assert "NaN detected" not in res.stderr
+    manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    n = manifest["counts"]["nan_warnings"]
+    assert n > 0 and f"NaN        {n} CasADi 'NaN detected' warnings" in res.stdout
