@@ -352,7 +352,7 @@ class System:
         if "f" not in self._cache:
             import casadi as ca
 
-            x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
+            x, u = ca.SX.sym("state", self.nx), ca.SX.sym("control", self.nu)
             xdot = ca.vertcat(self.dynamics(x, u))
             if xdot.shape != (self.nx, 1):
                 raise SystemDefinitionError(
@@ -509,7 +509,7 @@ class System:
         if "parts" not in self._cache:
             import casadi as ca
 
-            x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
+            x, u = ca.SX.sym("state", self.nx), ca.SX.sym("control", self.nu)
             f = ca.Function("f", [x, u], [self.dynamics_function()(x, u)])
             self._cache["parts"] = {
                 "ocp": _digest(json.dumps(self.settings(), sort_keys=True).encode()),

@@ -26,7 +26,7 @@ class PlanningModel:
         self.system, self.dt, self.substeps = system, float(dt), int(substeps)
         self.threads = max(1, int(threads))
         f = system.dynamics_function()
-        x = ca.SX.sym("x", system.nx)
+        x = ca.SX.sym("state", system.nx)
         u = ca.SX.sym("u", system.nu)
         h = self.dt / self.substeps
         xn = rk4(f, x, u, h, self.substeps)

@@ -105,7 +105,7 @@ def smooth_controls(system: System, times: np.ndarray, rng) -> np.ndarray:
 def _rk4_step(system: System, h: float):
     import casadi as ca
 
-    x, u = ca.SX.sym("x", system.nx), ca.SX.sym("u", system.nu)
+    x, u = ca.SX.sym("state", system.nx), ca.SX.sym("control", system.nu)
     return ca.Function("rk4", [x, u], [rk4(system.dynamics_function(), x, u, h)])
 
 
