@@ -63,7 +63,7 @@ def naive_solve(system, x0, goal):
     for i in range(nu):
         opti.subject_to(opti.bounded(o.u_lower[i], U[i, :], o.u_upper[i]))
     opti.subject_to(opti.bounded(o.tf_bounds[0], tf, o.tf_bounds[1]))
-    Xg, Ug, tfg = o.initial_guess(np.asarray(x0, float), o.goals[goal], o.guesses[0], N)
+    Xg, Ug, tfg = o.cold_start(np.asarray(x0, float), o.goals[goal], o.guesses[0], N)
     opti.set_initial(X, Xg.T)
     opti.set_initial(U, Ug.T)
     opti.set_initial(tf, tfg)

@@ -148,7 +148,7 @@ class Transcription:
     def guess(self, x0, goal: int, guess: str) -> np.ndarray:
         """The system's cold initial guess as a trajectory vector."""
         s = self.system
-        X, U, tf = s.ocp.initial_guess(np.asarray(x0, float), s.ocp.goals[goal], guess, self.N)
+        X, U, tf = s.ocp.cold_start(np.asarray(x0, float), s.ocp.goals[goal], guess, self.N)
         w0 = s.pack(X, U, tf)
         return np.clip(w0, self.lbx, self.ubx)
 

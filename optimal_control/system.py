@@ -10,7 +10,6 @@ controls (N - 1) * nu, then the final time tf.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import math
@@ -53,8 +52,9 @@ class OCP:
 
     ``initial_guess(x0, goal, guess, n_knots) -> (X (N, nx), U (N-1, nu), tf)`` builds the cold
     start named ``guess`` (one of ``guesses``) toward ``goal``. Every (goal, guess) pair is a start.
-    Default: ``straight_line_guess`` (one per goal). ``ipopt_options`` are merged into both
-    solvers' options (cold and warm starts), e.g. ``{"ipopt.max_iter": 3000}``.
+    Default (None): ``straight_line_guess`` (one per goal); ``cold_start`` calls either.
+    ``ipopt_options`` are merged into both solvers' options (cold and warm starts), e.g.
+    ``{"ipopt.max_iter": 3000}``.
     """
 
     tf_bounds: tuple[float, float]
@@ -71,11 +71,13 @@ class OCP:
     time_weight: float = 1.0
     ipopt_options: Mapping[str, Any] = field(default_factory=dict, hash=False)
 
-    def __post_init__(self):
-        if self.initial_guess is None:
-            object.__setattr__(self, "initial_guess", functools.partial(
-                straight_line_guess, nu=len(self.u_lower),
-                tf=math.sqrt(self.tf_bounds[0] * self.tf_bounds[1])))
+    def cold_start(self, x0, goal: Goal, guess: str, n_knots: int):
+        """The initial guess ``guess`` toward ``goal``: ``initial_guess``, or by default
+        ``straight_line_guess`` with tf the geometric mean of the tf bounds."""
+        if self.initial_guess is not None:
+            return self.initial_guess(x0, goal, guess, n_knots)
+        return straight_line_guess(x0, goal, guess, n_knots, nu=len(self.u_lower),
+                                   tf=math.sqrt(self.tf_bounds[0] * self.tf_bounds[1]))
 
     @property
     def starts(self) -> list[tuple[int, str]]:
@@ -682,8 +684,8 @@ def _check_system(s: System) -> None:
     for g in o.goals:
         if not isinstance(g, Goal) or len(g.target) != nx:
             fail("ocp.goals", f"entries must be Goal with {nx} targets, got {g!r}")
-    if not callable(o.initial_guess):
-        fail("ocp.initial_guess", "must be callable")
+    if o.initial_guess is not None and not callable(o.initial_guess):
+        fail("ocp.initial_guess", "must be callable or None")
     if not o.guesses:
         fail("ocp.guesses", "must name at least one initial guess")
 

@@ -19,7 +19,7 @@ def test_defaults_are_derived():
     assert s.ocp.starts == [(0, "default"), (1, "default")]
     assert s.ocp.x_lower == (-np.inf, -np.inf) and s.labeling_names == ("expert",)
     x0 = np.array([0.2, -0.1])
-    X, U, tf = s.ocp.initial_guess(x0, s.ocp.goals[1], "default", 25)
+    X, U, tf = s.ocp.cold_start(x0, s.ocp.goals[1], "default", 25)
     np.testing.assert_allclose(X[[0, -1]], [x0, [1.0, 0.0]])
     assert U.shape == (24, 1) and s.ocp.tf_bounds[0] < tf < s.ocp.tf_bounds[1]
     # the MuJoCo map is (qpos, qvel) <-> state, ctrl = u
@@ -120,7 +120,7 @@ def test_nan_warnings_are_counted_not_printed(tmp_path, cli):
     plugin.write_text(
         "import dataclasses\n"
         "import casadi as ca\n"
-        f"from tests.minimal_system import make_system as _make\n"
+        "from tests.minimal_system import make_system as _make\n"
         "def make_system():\n"
         "    return dataclasses.replace(_make(), name='nanhinge', dynamics=lambda x, u: "
         "ca.vertcat(x[1], u[0] + 1e-6 * ca.sqrt(x[0] + 0.3)), _cache={})\n")
