@@ -362,3 +362,24 @@ def test_openloop_check_stops_at_joint_limits_and_state_bounds():
         make_system().ocp, x_lower=(-np.inf, -0.3), x_upper=(np.inf, 0.3)), _cache={})
     assert {r.limit for r in openloop_runs(bounded, n_sequences=3)} <= {
         "state 'qdot' reached its OCP bound 0.3", "state 'qdot' reached its OCP bound -0.3"}
+
+
+def test_derived_success_error_equals_the_former_explicit_ones():
+    """The pendulum and vehicle used to state these formulas; the derived nearest-goal error
+    agrees to round-off and gives the same success flags."""
+    from optimal_control.system import wrap_angle
+
+    rng = np.random.default_rng(0)
+    former = {
+        "pendulum": lambda x: np.hypot(wrap_angle(x[:, 0] - np.pi), x[:, 1]),
+        "vehicle": lambda x: np.sqrt(x[:, 0] ** 2 + x[:, 1] ** 2 + wrap_angle(x[:, 2]) ** 2
+                                     + x[:, 3] ** 2),
+    }
+    for name, formula in former.items():
+        s = get_system(name)
+        goals = np.array([[t for t in g.target] for g in s.ocp.goals])
+        X = np.concatenate([rng.uniform(-8, 8, (20000, s.nx)),
+                            goals.repeat(5000, 0) + rng.normal(0, 0.2, (5000 * len(goals), s.nx))])
+        err, ok = s.succeeded(X)
+        np.testing.assert_allclose(err, formula(X), rtol=0, atol=1e-14)
+        np.testing.assert_array_equal(ok, formula(X) < s.success_tolerance)
