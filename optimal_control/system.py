@@ -422,10 +422,20 @@ class System:
                         inertial.diaginertia = np.asarray(inertial.diaginertia) * mass_scale
                     if inertial.fullinertia is not None:
                         inertial.fullinertia = np.asarray(inertial.fullinertia) * mass_scale
+            # geom masses or densities set by default classes are scaled in the classes
+            defaults = [root.default, *root.find_all("default")]
+            classes_set_mass = False
+            for d in defaults:
+                if d.geom is not None and d.geom.mass is not None:
+                    d.geom.mass = d.geom.mass * mass_scale
+                    classes_set_mass = True
+                if d.geom is not None and d.geom.density is not None:
+                    d.geom.density = d.geom.density * mass_scale
+                    classes_set_mass = True
             for geom in root.find_all("geom"):
                 if geom.mass is not None:
                     geom.mass = geom.mass * mass_scale
-                else:
+                elif geom.density is not None or not classes_set_mass:
                     geom.density = (1000.0 if geom.density is None else geom.density) * mass_scale
         if timestep is not None:
             root.option.timestep = timestep
@@ -433,10 +443,19 @@ class System:
             f"{k}={v}" for k, v in (("mass_scale", mass_scale), ("timestep", timestep))
             if v is not None and not (k == "mass_scale" and v == 1.0)
         )
-        return dataclasses.replace(
+        out = dataclasses.replace(
             self, name=f"{self.name}[{tag}]" if tag else self.name,
             mjcf=root.to_xml_string(), _cache={},
         )
+        want = self.model().body_mass * mass_scale
+        got = out.model().body_mass
+        if not np.allclose(got, want, rtol=1e-9, atol=0.0):
+            body = int(np.argmax(np.abs(got - want)))
+            raise SystemDefinitionError(
+                f"system {self.name!r}: variant(mass_scale={mass_scale}) could not scale the mass "
+                f"of body {body} ({got[body]:g} instead of {want[body]:g}); give its geoms or "
+                "inertial explicit masses")
+        return out
 
     # -- labels and success ------------------------------------------------------------------
     def classes(self, Z: Array) -> Array:

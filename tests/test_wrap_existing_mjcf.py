@@ -66,3 +66,13 @@ def test_suite_cartpole_wrapped_as_it_is():
     env = environment(s, random=1, control_timestep=0.02)
     ts = env.step(np.array([0.5]))
     assert ts.observation["state"].shape == (4,)
+
+
+def test_variant_scales_masses_set_by_default_classes():
+    """The suite's pole takes its geom mass from the default class "pole"."""
+    s = wrap_suite_cartpole()
+    heavy = s.variant(mass_scale=1.1)
+    np.testing.assert_allclose(heavy.model().body_mass, 1.1 * s.model().body_mass, rtol=1e-12)
+    np.testing.assert_allclose(heavy.model().body_inertia, 1.1 * s.model().body_inertia,
+                               rtol=1e-9)
+    assert heavy.settings_parts()["mjcf"] != s.settings_parts()["mjcf"]
