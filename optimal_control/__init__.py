@@ -7,14 +7,17 @@ from optimal_control.system import (
     OCP,
     Goal,
     MujocoMap,
+    ReportFigures,
+    RLTask,
     Sampling,
     System,
+    TrackingSettings,
     Validation,
     joint_state_map,
 )
 
 __all__ = [
-    "OCP", "Dataset", "Goal", "MujocoMap", "PluginError", "Registry", "Sampling", "System",
-    "SystemDefinitionError", "SystemNotFound", "TrajmoeError", "Validation", "check_system",
-    "get_system", "joint_state_map", "load_dataset",
+    "OCP", "Dataset", "Goal", "MujocoMap", "PluginError", "RLTask", "Registry", "ReportFigures",
+    "Sampling", "System", "SystemDefinitionError", "SystemNotFound", "TrackingSettings",
+    "TrajmoeError", "Validation", "check_system", "get_system", "joint_state_map", "load_dataset",
 ]
