@@ -10,7 +10,7 @@ from pathlib import Path
 from eval import args as args_
 from optimal_control.errors import TrajmoeError
 
-CLUSTERINGS = ("custom", "kmeans", "pca-kmeans", "random")
+CLUSTERINGS = ("custom", "auto", "kmeans", "pca-kmeans", "random")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,8 +26,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="model directory to write")
     p.add_argument("--model", choices=("snn", "moe"), default="moe", help="[moe]")
     p.add_argument("--clustering", choices=CLUSTERINGS, default="custom",
-                   help="how experts are formed; custom = the system's expert labels [custom]")
-    p.add_argument("--k", type=int, help="number of experts [the system's n_experts]")
+                   help="how experts are formed; custom = the system's expert labels, auto = "
+                   "the groups inside which the solutions vary continuously, found from the data "
+                   "(prints what it found) [custom]")
+    p.add_argument("--k", type=int,
+                   help="number of experts [the system's n_experts; auto finds its own]")
     p.add_argument("--retrain", choices=("none", "argmax", "softmax"), default="none",
                    help="retraining after individual training [none]")
     p.add_argument("--eps", type=args_.positive_float, default=1.0,
@@ -95,7 +98,10 @@ def cmd_train(args) -> int:
     summary = {"model": str(args.out), "kind": args.model, "samples": int(train.converged.sum()),
                "seconds": round(time.perf_counter() - t0, 1)}
     if args.model == "moe":
-        summary["experts"] = model.n_experts
+        summary["experts"] = model.n_experts_
         summary["classifier_held_out_accuracy"] = model.classifier_accuracy_
+        if model.clustering_report_ is not None:
+            print(model.clustering_report_.summary(
+                model.labels_, train.labels[train.converged], reference_name="label"))
     print(json.dumps(summary))
     return 0

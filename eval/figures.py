@@ -78,3 +78,22 @@ def success_bars(rows: list[dict], path: Path, *, title: str) -> Path:
     ax.set_title(title)
     ax.legend(loc="lower right")
     return _save(fig, path)
+
+
+def found_groups(P: np.ndarray, groups: np.ndarray, path: Path, *, xlabel: str, ylabel: str,
+                 axes: tuple[int, int] = (0, 1), reference: np.ndarray | None = None,
+                 reference_title: str = "system labels") -> Path:
+    """The groups ``clustering="auto"`` found, on the plane of two parameter axes (pendulum:
+    (θ0, ω0)); with ``reference`` labels of the same samples, a panel of those beside it."""
+    panels = {} if reference is None else {reference_title: reference}
+    panels["auto"] = groups
+    fig, axs = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 4), squeeze=False)
+    i, j = axes
+    for ax, (name, lab) in zip(axs[0], panels.items(), strict=True):
+        k = int(lab.max()) + 1
+        cmap = "tab10" if k <= 10 else "tab20"
+        ax.scatter(P[:, i], P[:, j], c=lab % 20, cmap=cmap, s=6, vmin=0, vmax=9 if k <= 10 else 19)
+        ax.set_title(f"{name} ({len(np.unique(lab))} groups)")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+    return _save(fig, path)

@@ -38,6 +38,10 @@ from moe.validation import Constraint, check_params, int_at_least, is_int, is_re
 _KINDS: dict[str, type[NetworkEstimator]] = {}
 
 
+def _json_value(value: Any) -> Any:
+    return value.to_dict() if hasattr(value, "to_dict") else value
+
+
 def _chain(*callbacks: ProgressFn) -> ProgressFn:
     def call_all(report: EpochReport) -> None:
         for callback in callbacks:
@@ -68,8 +72,11 @@ class NetworkEstimator(BaseEstimator, ABC):
         ),
         "verbose": Constraint(lambda v: isinstance(v, bool), "a bool"),
     }
-    #: Fitted attributes stored in model.json (JSON values) by ``save``.
+    #: Fitted attributes stored in model.json (JSON values, or objects with ``to_dict``) by
+    #: ``save``.
     _json_attributes: ClassVar[tuple[str, ...]] = ()
+    #: Those of ``_json_attributes`` that models saved by earlier versions lack (None on load).
+    _optional_json_attributes: ClassVar[tuple[str, ...]] = ()
     #: Parameters holding width tuples (JSON turns them into lists; ``load`` turns them back).
     _tuple_params: ClassVar[tuple[str, ...]] = ()
 
@@ -99,6 +106,10 @@ class NetworkEstimator(BaseEstimator, ABC):
         independent 32-bit seeds from it, one per randomised step."""
         seed = self.random_state
         self.seed_ = int(np.random.SeedSequence().entropy) if seed is None else int(seed)
+        return self._child_seeds(n)
+
+    def _child_seeds(self, n: int) -> list[int]:
+        """The first ``n`` seeds derived from ``seed_`` (the i-th does not depend on ``n``)."""
         children = np.random.SeedSequence(self.seed_).spawn(n)
         return [int(child.generate_state(1)[0]) for child in children]
 
@@ -215,7 +226,9 @@ class NetworkEstimator(BaseEstimator, ABC):
             "kind": type(self).__name__,
             "params": self.get_params(),
             "architecture": architecture,
-            "attributes": {name: getattr(self, name) for name in self._json_attributes},
+            "attributes": {
+                name: _json_value(getattr(self, name)) for name in self._json_attributes
+            },
             "versions": package_versions(),
             "metadata": dict(metadata or {}),
         }
@@ -252,8 +265,12 @@ class NetworkEstimator(BaseEstimator, ABC):
             for k, v in document["params"].items()
         }
         model = cls(**params)
+        attributes = document["attributes"]
         for name in cls._json_attributes:
-            setattr(model, name, document["attributes"][name])
+            if name in attributes or name not in cls._optional_json_attributes:
+                setattr(model, name, attributes[name])
+            else:
+                setattr(model, name, None)
         model.metadata_ = document["metadata"]
         networks = {}
         for name, sizes in document["architecture"].items():

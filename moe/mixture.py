@@ -10,7 +10,7 @@ import numpy as np
 from sklearn.base import RegressorMixin
 
 from moe.base import NetworkEstimator
-from moe.clustering import cluster_trajectories
+from moe.clustering import GroupReport, cluster_trajectories, find_continuous_groups
 from moe.errors import MoEError
 from moe.fast import Predictor, build_predictor
 from moe.networks import FrozenMLP, Mixture, ScaledMLP
@@ -28,7 +28,7 @@ from moe.validation import (
     positive_real,
 )
 
-CLUSTERINGS = ("custom", "kmeans", "pca-kmeans", "random")
+CLUSTERINGS = ("custom", "auto", "kmeans", "pca-kmeans", "random")
 RETRAINS = ("none", "argmax", "softmax")
 
 #: Narrowest hidden layer of a ``"scaled:H"`` regressor (authors' rule).
@@ -60,8 +60,10 @@ class MoE(RegressorMixin, NetworkEstimator):
 
     Training (paper §II-III):
 
-    1. Cluster the samples: ``"custom"`` uses the ``labels`` passed to ``fit``; ``"kmeans"`` runs
-       k-means on standardised Z; ``"pca-kmeans"`` first keeps 90% of their variance by PCA
+    1. Cluster the samples: ``"custom"`` uses the ``labels`` passed to ``fit``; ``"auto"`` finds
+       the groups inside which Z varies continuously with P, and their number, from P and Z
+       (:func:`moe.clustering.find_continuous_groups`); ``"kmeans"`` runs k-means on
+       standardised Z; ``"pca-kmeans"`` first keeps 90% of their variance by PCA
        (and uses MiniBatchKMeans above 10,000 samples); both keep the best of 3 initialisations.
     2. Train individually: the classifier (cross-entropy, early stopping on held-out accuracy),
        and each regressor on its own cluster only, with its own scalers (SmoothL1).
@@ -76,8 +78,9 @@ class MoE(RegressorMixin, NetworkEstimator):
     cluster so every expert keeps samples to stop early with. Defaults: see :mod:`moe.base`.
 
     Args:
-        n_experts: Number of experts r (clusters).
-        clustering: ``"custom"``, ``"kmeans"``, ``"pca-kmeans"`` or ``"random"``.
+        n_experts: Number of experts r (clusters); ignored by ``"auto"``, which finds it
+            (``n_experts_``).
+        clustering: ``"custom"``, ``"auto"``, ``"kmeans"``, ``"pca-kmeans"`` or ``"random"``.
         classifier_hidden: Hidden widths of the classifier, e.g. ``(50,)`` or ``(500,)``.
         regressor_hidden: Hidden widths of every regressor, e.g. ``(20,)``; or ``"scaled:H"``
             (see :func:`regressor_widths`; equal shares for ``"random"``).
@@ -98,6 +101,9 @@ class MoE(RegressorMixin, NetworkEstimator):
         n_features_in_: Input dimension d.
         n_outputs_: Output dimension m.
         seed_: The seed actually used.
+        n_experts_: Number of experts trained (``n_experts``, or the number ``"auto"`` found).
+        clustering_report_: What ``"auto"`` found (a :class:`~moe.clustering.GroupReport`;
+            ``summary()`` prints it), ``None`` for the other clusterings.
         labels_: Cluster of each training sample, shape ``(n_samples,)`` (for ``"random"``:
             the trained gate's argmax).
         classifier_: The gate, a :class:`~moe.networks.ScaledMLP` giving logits.
@@ -126,7 +132,9 @@ class MoE(RegressorMixin, NetworkEstimator):
         "seed_",
         "classifier_accuracy_",
         "history_",
+        "clustering_report_",
     )
+    _optional_json_attributes = ("clustering_report_",)
     _tuple_params = ("classifier_hidden", "regressor_hidden")
 
     def __init__(
@@ -188,7 +196,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         self._check_params()
         P, Z = check_training_pair(P, Z)
         n, k = len(P), self.n_experts
-        if k > n:
+        if k > n and self.clustering != "auto":
             raise MoEError(
                 f"n_experts={k} is larger than the number of samples ({n}); use at most "
                 f"{n // 2} experts (each needs 2 samples) or more data"
@@ -202,13 +210,18 @@ class MoE(RegressorMixin, NetworkEstimator):
         trainer = self._trainer(progress)
         rng = np.random.default_rng(split_seed)
         self.history_ = {}
+        self.clustering_report_ = None
         if self.clustering == "random":
+            self.n_experts_ = k
             held_out = holdout_mask(n, self.validation_fraction, rng)
             self._fit_coupled(trainer, P, Z, held_out, mixture_seed)
             self.labels_ = self._frozen_gate(P).argmax(axis=1)
             self.classifier_accuracy_ = None
         else:
-            self.labels_ = self._cluster_labels(Z, labels, cluster_seed)
+            self.labels_ = self._cluster_labels(P, Z, labels, cluster_seed)
+            self.n_experts_ = int(self.labels_.max()) + 1
+            if self.n_experts_ != k:  # "auto": one seed per expert found (the first 4 stay)
+                expert_seeds = self._child_seeds(4 + self.n_experts_)[4:]
             held_out = holdout_mask(n, self.validation_fraction, rng, groups=self.labels_)
             self._fit_individual(trainer, P, Z, held_out, gate_seed, expert_seeds)
             if self.retrain != "none":
@@ -219,10 +232,13 @@ class MoE(RegressorMixin, NetworkEstimator):
         self._build_fast()
         return self
 
-    def _cluster_labels(self, Z: np.ndarray, labels: Any, seed: int) -> np.ndarray:
+    def _cluster_labels(self, P: np.ndarray, Z: np.ndarray, labels: Any, seed: int) -> np.ndarray:
         """The cluster of every sample, shape ``(n,)``; each cluster needs 2 samples."""
         n, k = len(Z), self.n_experts
-        if self.clustering == "custom":
+        if self.clustering == "auto":
+            labels, self.clustering_report_ = find_continuous_groups(P, Z)
+            k = self.clustering_report_.n_groups
+        elif self.clustering == "custom":
             if labels is None:
                 raise MoEError(
                     "clustering='custom' needs labels: call fit(P, Z, labels) with the expert "
@@ -252,7 +268,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         expert_seeds: list[int],
     ) -> None:
         """Train the classifier on ``labels_`` and each regressor on its own cluster."""
-        k = self.n_experts
+        k = self.n_experts_
         self.classifier_, self.history_["classifier"] = trainer.classifier(
             P, self.labels_, held_out, tuple(self.classifier_hidden), k, gate_seed
         )
@@ -338,7 +354,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         return self._frozen_gate(check_query("MoE", P, self.n_features_in_)).argmax(axis=1)
 
     def predict_proba(self, P: Any) -> np.ndarray:
-        """Gate probabilities ``softmax(logits / T)``, shape ``(n_queries, n_experts)``.
+        """Gate probabilities ``softmax(logits / T)``, shape ``(n_queries, n_experts_)``.
 
         ``T`` is ``eps`` for gates trained through the softmax blend (``"random"``,
         ``retrain="softmax"``) and 1 otherwise.
@@ -359,7 +375,11 @@ class MoE(RegressorMixin, NetworkEstimator):
 
     def _restore(self, networks: dict[str, ScaledMLP], arrays: dict[str, np.ndarray]) -> None:
         self.classifier_ = networks["classifier"]
-        self.regressors_ = [networks[f"regressor_{e}"] for e in range(self.n_experts)]
+        n_regressors = sum(name.startswith("regressor_") for name in networks)
+        self.regressors_ = [networks[f"regressor_{e}"] for e in range(n_regressors)]
+        self.n_experts_ = n_regressors
+        if isinstance(self.clustering_report_, dict):
+            self.clustering_report_ = GroupReport(**self.clustering_report_)
         self.labels_ = arrays["labels"]
         self._freeze()
         self._build_fast()

@@ -1,0 +1,169 @@
+"""clustering="auto": groups of continuous solutions found from P and Z (synthetic maps with
+known jumps; fast)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from sklearn.metrics import adjusted_rand_score
+
+from moe import MoE, MoEError, load_model
+from moe.clustering import GroupReport, find_continuous_groups
+
+T = np.linspace(0, 1, 30)
+
+
+def grid(n1: int = 40, n2: int = 30) -> np.ndarray:
+    a, b = np.meshgrid(np.linspace(-1, 1, n1), np.linspace(-1, 1, n2))
+    return np.column_stack([a.ravel(), b.ravel()])
+
+
+def uniform(n: int = 1500, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-1, 1, size=(n, 2))
+
+
+def trajectories(P: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """A smooth map from P to 30-point curves, plus ``offset * t`` (a jump where it jumps)."""
+    smooth = np.sin(2 * np.outer(P[:, 0], T)) + np.cos(3 * np.outer(P[:, 1], T))
+    return smooth + offset[:, None] * T
+
+
+def step(P):
+    return (P[:, 0] > 0.1).astype(int)
+
+
+def circle(P):
+    return (np.hypot(P[:, 0] - 0.2, P[:, 1]) < 0.5).astype(int)
+
+
+def nested(P):
+    r = np.hypot(P[:, 0] - 0.2, P[:, 1])
+    return (r < 0.5).astype(int) + (r < 0.25)
+
+
+@pytest.mark.parametrize(
+    ("points", "truth", "jump"),
+    [
+        (grid, step, 3.0),
+        (uniform, step, 3.0),
+        (grid, step, 0.7),  # a small jump
+        (grid, circle, 3.0),
+        (uniform, circle, 3.0),
+        (grid, nested, 2.0),
+    ],
+    ids=["step-grid", "step-uniform", "small-step-grid", "circle-grid", "circle-uniform",
+         "nested-grid"],
+)
+def test_recovers_known_jumps(points, truth, jump):
+    P = points()
+    true = truth(P)
+    labels, report = find_continuous_groups(P, trajectories(P, jump * true))
+    assert report.n_groups == true.max() + 1, report.summary(labels, true)
+    assert adjusted_rand_score(true, labels) >= 0.95, report.summary(labels, true)
+    assert report.sizes == np.bincount(labels).tolist()
+    assert report.n_jump_edges > 0
+
+
+@pytest.mark.parametrize("points", [grid, uniform])
+def test_continuous_map_gives_one_group(points):
+    P = points()
+    steep = 3 * np.tanh(2 * P[:, 0])  # continuous, with a steep part
+    labels, report = find_continuous_groups(P, trajectories(P, steep))
+    assert report.n_groups == 1 and (labels == 0).all()
+
+
+def test_deterministic_and_independent_of_sample_order():
+    P = uniform(800, seed=1)
+    Z = trajectories(P, 3.0 * nested(P))
+    first, report = find_continuous_groups(P, Z)
+    again, report_again = find_continuous_groups(P, Z)
+    np.testing.assert_array_equal(first, again)
+    assert {**report.to_dict(), "seconds": 0} == {**report_again.to_dict(), "seconds": 0}
+    perm = np.random.default_rng(0).permutation(len(P))
+    shuffled, _ = find_continuous_groups(P[perm], Z[perm])
+    assert adjusted_rand_score(first[perm], shuffled) == 1.0
+
+
+def test_duplicated_parameters_and_constant_solutions():
+    P = np.repeat(grid(10, 10), 2, axis=0)  # every point twice
+    labels, report = find_continuous_groups(P, np.zeros((len(P), 3)))
+    assert report.n_groups == 1 and (labels == 0).all()
+    with pytest.raises(MoEError, match="at least 2 samples"):
+        find_continuous_groups(P[:1], np.zeros((1, 3)))
+
+
+def test_summary_has_the_contingency_table():
+    P = grid()
+    true = step(P)
+    labels, report = find_continuous_groups(P, trajectories(P, 3.0 * true))
+    text = report.summary(labels, true, reference_name="label")
+    assert "2 groups" in text and "| group | size | label 0 | label 1 |" in text
+    for g in range(2):
+        row = [int((labels == g).sum())] + [int(((labels == g) & (true == c)).sum())
+                                            for c in range(2)]
+        assert f"| {g} | " + " | ".join(map(str, row)) + " |" in text
+    assert GroupReport(**json.loads(json.dumps(report.to_dict()))) == report
+
+
+FAST = {"classifier_hidden": (20,), "regressor_hidden": (20,), "max_epochs": 15, "patience": 5}
+
+
+@pytest.fixture(scope="module")
+def auto_moe():
+    P = grid()
+    Z = trajectories(P, 2.0 * nested(P))
+    return MoE(7, clustering="auto", random_state=0, **FAST).fit(P, Z), P, Z
+
+
+def test_moe_auto_finds_its_number_of_experts(auto_moe):
+    model, P, Z = auto_moe
+    assert model.n_experts_ == 3 == model.clustering_report_.n_groups  # n_experts=7 ignored
+    assert len(model.regressors_) == 3
+    assert adjusted_rand_score(nested(P), model.labels_) >= 0.95
+    assert model.predict_proba(P[:4]).shape == (4, 3)
+    assert model.predict(P).shape == Z.shape
+    np.testing.assert_allclose(model.predict_one(P[5]), model.predict(P[5:6])[0], atol=1e-9)
+    np.testing.assert_allclose(model.fast_predictor()(P[7]), model.predict(P[7:8])[0],
+                               atol=1e-9)
+
+
+def test_moe_auto_is_deterministic_for_a_seed(auto_moe):
+    model, P, Z = auto_moe
+    again = MoE(7, clustering="auto", random_state=0, **FAST).fit(P, Z)
+    np.testing.assert_array_equal(again.predict(P), model.predict(P))
+
+
+def test_moe_auto_save_load_round_trip(auto_moe, tmp_path):
+    model, P, _ = auto_moe
+    model.save(tmp_path / "m")
+    loaded = load_model(tmp_path / "m")
+    assert loaded.n_experts_ == 3 and loaded.clustering == "auto"
+    assert isinstance(loaded.clustering_report_, GroupReport)
+    assert loaded.clustering_report_ == model.clustering_report_
+    np.testing.assert_array_equal(loaded.labels_, model.labels_)
+    np.testing.assert_array_equal(loaded.predict(P), model.predict(P))
+    np.testing.assert_array_equal(loaded.predict_one(P[3]), model.predict_one(P[3]))
+
+
+def test_model_saved_without_a_clustering_report_still_loads(tmp_path):
+    """Models saved before "auto" existed have no clustering_report_ in model.json."""
+    P = grid(12, 10)
+    labels = step(P)
+    model = MoE(2, random_state=0, **FAST).fit(P, trajectories(P, 3.0 * labels), labels)
+    model.save(tmp_path / "m")
+    doc_path = tmp_path / "m" / "model.json"
+    doc = json.loads(doc_path.read_text())
+    del doc["attributes"]["clustering_report_"]
+    doc_path.write_text(json.dumps(doc))
+    loaded = MoE.load(tmp_path / "m")
+    assert loaded.clustering_report_ is None and loaded.n_experts_ == 2
+    np.testing.assert_array_equal(loaded.predict(P), model.predict(P))
+
+
+def test_moe_auto_refuses_labels():
+    P = grid(12, 10)
+    labels = step(P)
+    with pytest.raises(MoEError, match="labels are only used with clustering='custom'"):
+        MoE(2, clustering="auto", **FAST).fit(P, trajectories(P, labels), labels)
