@@ -69,6 +69,9 @@ def cmd_train(args) -> int:
     args_.writable_dir(args.out.parent, "the directory of --out")
     if args.k is not None and args.k < 1:
         raise TrajmoeError(f"--k must be >= 1, got {args.k}")
+    if args.k is not None and args.clustering == "auto":
+        raise TrajmoeError("--k is not used with --clustering auto, which finds the number of "
+                           "experts from the data; drop --k or choose another clustering")
     train = load_dataset(args.data)
     system = train.system
     try:

@@ -137,7 +137,7 @@ class GroupReport:
         quantiles = ", ".join(f"{q} {v:.3g}" for q, v in self.ratio_quantiles.items())
         lines = [
             f"clustering='auto': {self.n_groups} groups of sizes {self.sizes} "
-            f"({sum(self.sizes)} samples, {self.seconds:.1f} s)",
+            f"({sum(self.sizes)} samples, {self.seconds:.2f} s)",
             "",
             f"- graph: {self.n_neighbors} neighbours per sample, {self.n_edges} edges; "
             f"{self.n_jump_edges} jump edges ({self.n_jump_edges / max(self.n_edges, 1):.1%}) "

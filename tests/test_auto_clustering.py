@@ -167,3 +167,22 @@ def test_moe_auto_refuses_labels():
     labels = step(P)
     with pytest.raises(MoEError, match="labels are only used with clustering='custom'"):
         MoE(2, clustering="auto", **FAST).fit(P, trajectories(P, labels), labels)
+
+
+def test_figure_of_the_found_groups(tmp_path):
+    from eval.figures import found_groups
+
+    P = grid()
+    true = circle(P)
+    labels, _ = find_continuous_groups(P, trajectories(P, 3.0 * true))
+    path = found_groups(P, labels, tmp_path / "groups.png", xlabel="p0", ylabel="p1",
+                        reference=true)
+    assert path.stat().st_size > 10_000
+
+
+def test_train_cli_refuses_k_with_auto(tmp_path, capsys):
+    from eval.cli import main
+
+    code = main(["train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "m"),
+                 "--clustering", "auto", "--k", "3"])
+    assert code == 2 and "--k is not used with --clustering auto" in capsys.readouterr().err
