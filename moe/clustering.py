@@ -18,6 +18,7 @@ from sklearn.neighbors import NearestNeighbors
 
 from moe.errors import MoEError
 from moe.scaling import Standardizer
+from moe.validation import check_matrix, is_int, is_real
 
 #: Fraction of the variance of the standardised trajectories that "pca-kmeans" keeps.
 PCA_VARIANCE = 0.9
@@ -73,7 +74,8 @@ def cluster_trajectories(Z: np.ndarray, method: str, n_clusters: int, seed: int)
 N_NEIGHBORS = 10
 
 #: An edge is a jump when its normalised ratio is this many times the median normalised ratio
-#: (or above Otsu's threshold of the log ratios, when that is higher).
+#: of all edges (inside a continuous part the ratio stays within ~2-3 times its local typical
+#: value: the slope depends on the edge's direction; across a jump it grows like J / h).
 JUMP_FACTOR = 4.0
 
 #: A group holding fewer samples than this share of the data is merged into a neighbour group.
@@ -182,9 +184,17 @@ def find_continuous_groups(
         :class:`GroupReport`.
     """
     t0 = time.perf_counter()
+    P = check_matrix("P", P)
+    Z = check_matrix("Z", Z, columns="n_outputs")
     n = len(P)
+    if len(Z) != n:
+        raise MoEError(f"P and Z must have the same number of samples; got {n} and {len(Z)}")
     if n < 2:
         raise MoEError(f"clustering='auto' needs at least 2 samples, got {n}")
+    if not (is_int(n_neighbors) and n_neighbors >= 1):
+        raise MoEError(f"n_neighbors must be an int >= 1, got {n_neighbors!r}")
+    if not (is_real(min_group_fraction) and 0 <= min_group_fraction < 1):
+        raise MoEError(f"min_group_fraction must be in [0, 1), got {min_group_fraction!r}")
     k = min(n_neighbors, n - 1)
     Xp = Standardizer.fit(P).transform(P)
     Xz = Standardizer.fit(Z).transform(Z)
@@ -210,7 +220,7 @@ def find_continuous_groups(
     floor = 1e-12 * max(float(np.median(ratio)), 1e-300)
     rho = ratio / np.maximum(np.minimum(scale[src], scale[dst]), floor)
     log_rho = np.log(np.maximum(rho, 1e-300))
-    log_threshold = max(float(np.median(log_rho)) + np.log(JUMP_FACTOR), _otsu(log_rho))
+    log_threshold = float(np.median(log_rho)) + np.log(JUMP_FACTOR)
     jump = log_rho > log_threshold
     boundary = np.zeros(n, dtype=bool)
     boundary[src[jump]] = boundary[dst[jump]] = True
@@ -241,20 +251,6 @@ def find_continuous_groups(
         seconds=time.perf_counter() - t0,
     )
     return labels, report
-
-
-def _otsu(x: np.ndarray, bins: int = 256) -> float:
-    """Otsu's threshold of ``x``: the cut of its histogram with the largest between-class
-    variance (for edge ratios with jumps, the valley between the two modes)."""
-    counts, edges = np.histogram(x, bins)
-    centres = (edges[:-1] + edges[1:]) / 2
-    below = np.cumsum(counts)[:-1]
-    above = len(x) - below
-    mass = np.cumsum(counts * centres)[:-1]
-    mean_below = mass / np.maximum(below, 1)
-    mean_above = (mass[-1] + counts[-1] * centres[-1] - mass) / np.maximum(above, 1)
-    between = below * above * (mean_below - mean_above) ** 2
-    return float(edges[1:-1][np.argmax(between)])
 
 
 def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:

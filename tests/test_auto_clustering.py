@@ -90,8 +90,23 @@ def test_duplicated_parameters_and_constant_solutions():
     P = np.repeat(grid(10, 10), 2, axis=0)  # every point twice
     labels, report = find_continuous_groups(P, np.zeros((len(P), 3)))
     assert report.n_groups == 1 and (labels == 0).all()
-    with pytest.raises(MoEError, match="at least 2 samples"):
-        find_continuous_groups(P[:1], np.zeros((1, 3)))
+
+
+
+@pytest.mark.parametrize(
+    ("P", "Z", "kwargs", "message"),
+    [
+        (np.zeros((1, 2)), np.zeros((1, 3)), {}, "needs at least 2 samples, got 1"),
+        (np.zeros((5, 2)), np.zeros((4, 3)), {}, "same number of samples; got 5 and 4"),
+        (np.full((5, 2), np.nan), np.zeros((5, 3)), {}, "P contains NaN or infinity"),
+        (np.zeros(5), np.zeros((5, 3)), {}, "P must be a 2-D array"),
+        (np.zeros((5, 2)), np.zeros((5, 3)), {"n_neighbors": 0}, "n_neighbors must be an int"),
+        (np.zeros((5, 2)), np.zeros((5, 3)), {"min_group_fraction": 1.5}, "min_group_fraction"),
+    ],
+)
+def test_bad_input_is_refused_clearly(P, Z, kwargs, message):
+    with pytest.raises(MoEError, match=message):
+        find_continuous_groups(P, Z, **kwargs)
 
 
 def test_summary_has_the_contingency_table():
