@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -261,23 +262,35 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _join_boundary(labels: np.ndarray, src: np.ndarray, dst: np.ndarray,
                    rho: np.ndarray) -> np.ndarray:
-    """Give each unlabelled (-1) sample the label of its most continuous labelled neighbour,
-    front by front from the labelled samples; what no front reaches gets its own components."""
+    """Give the unlabelled (-1) samples labels by growing the labelled groups over the edges in
+    order of increasing ratio (seeded region growing): a sample joins the group it reaches
+    through the most continuous edge, possibly via other unlabelled samples, not merely the
+    group that happens to be adjacent first. What no group reaches forms its own components."""
+    n = len(labels)
     a, b, w = np.concatenate([src, dst]), np.concatenate([dst, src]), np.concatenate([rho, rho])
+    order = np.argsort(a, kind="stable")
+    b, w = b[order], w[order]
+    starts = np.concatenate([[0], np.cumsum(np.bincount(a, minlength=n))])
     labels = labels.copy()
-    while True:
-        open_ = (labels[a] < 0) & (labels[b] >= 0)
-        if not open_.any():
-            break
-        ia, ib = a[open_], b[open_]
-        order = np.lexsort((w[open_], ia))
-        ia, ib = ia[order], ib[order]
-        first = np.r_[True, ia[1:] != ia[:-1]]
-        labels[ia[first]] = labels[ib[first]]
+    seeds = (labels[a[order]] >= 0) & (labels[b] < 0)
+    heap = list(zip(w[seeds].tolist(), b[seeds].tolist(), labels[a[order]][seeds].tolist(),
+                    strict=True))
+    heapq.heapify(heap)
+    while heap:
+        _, i, group = heapq.heappop(heap)
+        if labels[i] >= 0:
+            continue
+        labels[i] = group
+        nb, nw = b[starts[i]:starts[i + 1]], w[starts[i]:starts[i + 1]]
+        for j, wj in zip(nb.tolist(), nw.tolist(), strict=True):
+            if labels[j] < 0:
+                heapq.heappush(heap, (wj, j, group))
     rest = labels < 0
     if rest.any():
-        both = rest[a] & rest[b]
-        labels[rest] = labels.max() + 1 + _components(len(labels), a[both], b[both])[rest]
+        a = np.concatenate([src, dst])
+        both = rest[a] & rest[np.concatenate([dst, src])]
+        pairs = _components(n, a[both], np.concatenate([dst, src])[both])
+        labels[rest] = labels.max() + 1 + pairs[rest]
     return np.unique(labels, return_inverse=True)[1]
 
 
