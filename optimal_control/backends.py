@@ -77,6 +77,7 @@ class RayBackend:
     ``127.0.0.1:6379`` or ``ray://host:10001``) and uses the cluster's CPUs."""
 
     name = "ray"
+    RETRIES = 3
 
     def __init__(self, workers: int | None = None, address: str | None = None):
         try:
@@ -124,7 +125,8 @@ class RayBackend:
                        ) -> Iterator:
         import ray
 
-        remote = ray.remote(num_cpus=1, max_retries=3)(fn)
+        # a task lost with its node (or its worker) is re-run elsewhere, up to RETRIES times
+        remote = ray.remote(num_cpus=1, max_retries=self.RETRIES)(fn)
         limit = in_flight or 2 * self.workers
         it = iter(tasks)
         pending = []
@@ -135,7 +137,16 @@ class RayBackend:
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                yield ray.get(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayTaskError:
+                    raise  # the task's own exception (also an instance of its class)
+                except ray.exceptions.RayError as exc:
+                    raise BackendError(
+                        f"the Ray cluster lost a task {self.RETRIES + 1} times "
+                        f"({type(exc).__name__}); finished work is kept: rerun the same command "
+                        "to resume") from None
+                yield result
             for t in it:
                 pending.append(remote.remote(t))
                 if len(pending) >= limit:
