@@ -52,8 +52,12 @@ def _free_ports(k: int) -> list[int]:
 def _node_group(args: list[str], env: dict, temp_dir: str) -> int:
     """Run `ray start ARGS` in a new session; return its process group (the node's processes)."""
     ports = _free_ports(14)
-    cmd = ["ray", "start", *args, "--node-ip-address=127.0.0.1", "--num-cpus=1",
-           f"--temp-dir={temp_dir}", "--disable-usage-stats",
+    # the `ray` command of this interpreter (a venv's, not whichever is first on PATH). Ray
+    # registers a node given 127.0.0.1 under the machine's own address, but the head's port
+    # answers on the loopback address too, which is the one the test connects to.
+    cmd = [sys.executable, "-m", "ray.scripts.scripts", "start", *args,
+           "--node-ip-address=127.0.0.1", "--num-cpus=1", f"--temp-dir={temp_dir}",
+           "--disable-usage-stats",
            f"--node-manager-port={ports[0]}", f"--object-manager-port={ports[1]}",
            f"--dashboard-agent-listen-port={ports[2]}", f"--dashboard-agent-grpc-port={ports[3]}",
            f"--metrics-export-port={ports[4]}", f"--runtime-env-agent-port={ports[5]}",
