@@ -24,11 +24,13 @@ to a loaded machine), and in wall time. Torch, MUMPS and the MoE run on one thre
 
     python bench/inference.py [--systems pendulum vehicle] [--pairs 50] [--queries 2000]
                               [--batch 1000] [--max-epochs 100] [--no-codegen] [--generate N]
+                              [--generate-vehicle N] [--data DIR] [--cache DIR]
 
-Datasets: /work/data/{system}-train, else /work/data/{system}-validation (complete ones only,
-i.e. with a manifest that verifies); else the pendulum generates a small one (``--generate``
-samples, default 300, cached under ~/.cache/trajmoe/bench); the vehicle is skipped with a note
-unless ``--generate-vehicle`` is given.
+Datasets: the ones ``trajmoe reproduce SYSTEM`` writes, ``runs/{system}/data/train``, else
+``runs/{system}/data/validation``, in the repository (complete ones only, i.e. with a manifest
+that verifies; ``--data DIR`` looks in ``DIR/{system}/data/...`` instead); else the pendulum
+generates a small one (``--generate`` samples, default 300, kept in ``runs/bench``); the vehicle
+is skipped with a note unless ``--generate-vehicle N`` is given.
 """
 
 from __future__ import annotations
@@ -45,20 +47,20 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-DATA = os.environ.get("TRAJMOE_DATA", "/work/data")
+RUNS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "runs")
 SIZES = {  # classifier hidden, regressor hidden (DESIGN.md, Learning)
     "pendulum": ((50,), (20,)),
     "vehicle": ((500,), "scaled:500"),
 }
 
 
-def find_dataset(name: str, generate_n: int | None, cache: str):
+def find_dataset(name: str, runs: str, generate_n: int | None, cache: str):
     """(Dataset, where it came from) or (None, why not)."""
     from optimal_control.dataset import DatasetError, load_dataset
 
     notes = []
     for split in ("train", "validation"):
-        d = os.path.join(DATA, f"{name}-{split}")
+        d = os.path.join(runs, name, "data", split)
         if not os.path.exists(os.path.join(d, "manifest.json")):
             notes.append(f"{d} incomplete or missing")
             continue
@@ -197,8 +199,10 @@ def main() -> None:
                     help="samples to generate for the pendulum when no dataset exists [300]")
     ap.add_argument("--generate-vehicle", type=int, default=0,
                     help="samples to generate for the vehicle when no dataset exists [0: skip]")
-    ap.add_argument("--cache", default=os.path.join(os.path.expanduser("~"), ".cache",
-                                                    "trajmoe", "bench"))
+    ap.add_argument("--data", default=RUNS,
+                    help="where `trajmoe reproduce` wrote its runs [the repository's runs/]")
+    ap.add_argument("--cache", default=os.path.join(RUNS, "bench"),
+                    help="where generated datasets are kept [runs/bench]")
     args = ap.parse_args()
 
     import torch
@@ -213,9 +217,11 @@ def main() -> None:
         system = get_system(name)
         gen = args.generate if name == "pendulum" else (
             args.generate_vehicle if name == "vehicle" else args.generate)
-        ds, where = find_dataset(name, gen, args.cache)
+        ds, where = find_dataset(name, args.data, gen, args.cache)
         if ds is None:
-            notes[name] = f"skipped: no complete dataset ({where})"
+            flag = "--generate-vehicle" if name == "vehicle" else "--generate"
+            notes[name] = (f"skipped: no complete dataset ({where}); make one with `trajmoe "
+                           f"reproduce {name}`, or pass {flag} N")
             print(f"[{name}] {notes[name]}", flush=True)
             continue
         print(f"[{name}] dataset {where}: {int(ds.converged.sum())}/{len(ds)} converged",

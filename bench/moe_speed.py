@@ -113,10 +113,10 @@ def latency(model: MoE, P: np.ndarray) -> None:
         for _ in range(2000):
             e = int(model.classifier_(x).argmax())
             model.regressors_[e](x)
-    print(
-        f"  torch inference_mode, same networks, one query: "
-        f"{(time.perf_counter() - t) / 2000 * 1e6:.1f} us"
-    )
+    torch_s = (time.perf_counter() - t) / 2000
+    print(f"  torch inference_mode, same networks, one query: {torch_s * 1e6:.1f} us")
+    print(f"  RATIO one query, torch inference_mode / predict_one p50: "
+          f"{torch_s / np.median(times):.2f}x")
 
 
 def main() -> None:
