@@ -13,14 +13,19 @@ subset the full training set would use (``--cold-fraction``; the default matches
 
 (d) IPOPT against FATROP (a Riccati-based interior point method in CasADi's wheel), same run,
     same samples (the first ``--n-solver`` of the training split), every cold start of
-    ``system.ocp.starts`` from the same initial guess, tolerance 1e-8 for both: IPOPT as the
-    generator builds it (compiled C when gcc works, ``Transcription``), IPOPT and FATROP on
-    CasADi's interpreted functions (the like-for-like pair). Optimality check per sample on the
+    ``system.ocp.starts`` from the same initial guess, tolerance 1e-8 for both, the solvers in
+    turn on each start: IPOPT as the generator builds it (compiled C when gcc works,
+    ``Transcription``) against FATROP compiled by CasADi's JIT (gcc), and both on CasADi's
+    interpreted functions. Optimality check per sample on the
     cheapest converged start: the same cost (relative 1e-6, the generator's ``IMPROVE_RTOL``),
     which is cheaper otherwise, and the same homotopy class (``system.labels``); convergence rate
     per start. FATROP needs the decision vector stage by stage (x_0, u_0, x_1, ...) and tf as a
     state carried along (tf_{k+1} = tf_k), and its gap-closing constraints as x_{k+1} - F(x_k, u_k)
     ahead of each stage's other constraints; solutions are mapped back to the paper's layout.
+    Then warm solves, the generator's sweep step: every sample from the best solution of its
+    nearest neighbour (IPOPT with that solution's multipliers, as the generator does; FATROP
+    1.1.8 takes no multipliers, so from the primal point, with IPOPT's warm ``mu_init`` and
+    bound pushes, and once with its cold options); each warm cost is compared with IPOPT's.
 
     python bench/ocp_throughput.py [--systems pendulum vehicle] [--n-naive 60] [--n-ours 1200]
                                    [--n-solver 50]
@@ -90,8 +95,10 @@ def naive_solve(system, x0, goal):
 class FatropTranscription:
     """The OCP of ``system`` in FATROP's stage-wise form (see (d) above), built once."""
 
-    def __init__(self, system):
+    def __init__(self, system, jit: bool = False):
         import casadi as ca
+
+        from optimal_control.ocp import _jit_options
 
         o = system.ocp
         nx, nu, N = system.nx, system.nu, o.n_knots
@@ -136,13 +143,18 @@ class FatropTranscription:
             self.ubg.append(ub)
         nlp = {"x": ca.vertcat(*w), "p": p, "f": J, "g": ca.vertcat(*g)}
         opts = {"structure_detection": "auto", "equality": equality, "expand": True,
-                "print_time": False,
-                "fatrop": {"print_level": 0, "tol": 1e-8, "max_iter": 1000}}
+                "print_time": False, **(_jit_options() if jit else {})}
+        cold = {"print_level": 0, "tol": 1e-8, "max_iter": 1000}
+        # warm starts: FATROP 1.1.8 takes no multipliers (it has no warm_start_init_point
+        # option); the primal point with IPOPT's warm barrier parameter and bound pushes
+        warm = {**cold, "max_iter": 300, "mu_init": 1e-4, "bound_push": 1e-6,
+                "bound_frac": 1e-6}
         cwd = os.getcwd()
         with tempfile.TemporaryDirectory() as tmp:  # the interface saves a file in the cwd
             os.chdir(tmp)
             try:
-                self.solver = ca.nlpsol("fatrop", "fatrop", nlp, opts)
+                self.cold = ca.nlpsol("fatrop", "fatrop", nlp, {**opts, "fatrop": cold})
+                self.warm = ca.nlpsol("fatrop_warm", "fatrop", nlp, {**opts, "fatrop": warm})
             finally:
                 os.chdir(cwd)
         stage = nx + 1 + nu
@@ -151,61 +163,126 @@ class FatropTranscription:
         self.tf_idx = np.arange(N) * stage + nx
         self.nw = N * (nx + 1) + (N - 1) * nu
 
-    def solve(self, x0, goal: int, z0):
-        """(converged, cost, iterations, seconds, z in the paper's layout) from guess ``z0``."""
-        X, U, tf = self.system.unpack(np.asarray(z0)[None])
-        w0 = np.empty(self.nw)
-        w0[self.x_idx], w0[self.u_idx], w0[self.tf_idx] = X[0].ravel(), U[0].ravel(), tf[0]
-        w0 = np.clip(w0, self.lbx, self.ubx)
+    def stage_wise(self, z) -> np.ndarray:
+        """A trajectory vector (paper layout) in this NLP's layout."""
+        X, U, tf = self.system.unpack(np.asarray(z)[None])
+        w = np.empty(self.nw)
+        w[self.x_idx], w[self.u_idx], w[self.tf_idx] = X[0].ravel(), U[0].ravel(), tf[0]
+        return w
+
+    def paper(self, w) -> np.ndarray:
+        return self.system.pack(w[self.x_idx].reshape(self.N, self.nx),
+                                w[self.u_idx].reshape(self.N - 1, self.nu), w[self.tf_idx[0]])
+
+    def solve(self, x0, goal: int, w0, lam_x0=None, lam_g0=None):
+        """(converged, cost, iterations, seconds, w, lam_x, lam_g) from ``w0`` (this NLP's
+        layout); with multipliers, the warm-start solver."""
+        warm = lam_x0 is not None
+        args = {"x0": np.clip(w0, self.lbx, self.ubx), "lbx": self.lbx, "ubx": self.ubx,
+                "p": np.concatenate([np.asarray(x0, float), self.targets[goal]]),
+                "lbg": self.lbg[goal], "ubg": self.ubg[goal]}
+        if warm:
+            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+        solver = self.warm if warm else self.cold
         t0 = time.perf_counter()
         try:
-            sol = self.solver(x0=w0, p=np.concatenate([np.asarray(x0, float), self.targets[goal]]),
-                              lbx=self.lbx, ubx=self.ubx, lbg=self.lbg[goal], ubg=self.ubg[goal])
+            sol = solver(**args)
         except RuntimeError:
-            return False, np.inf, 0, time.perf_counter() - t0, None
+            return False, np.inf, 0, time.perf_counter() - t0, None, None, None
         elapsed = time.perf_counter() - t0
-        stats = self.solver.stats()
+        stats = solver.stats()
         w = np.asarray(sol["x"]).ravel()
         ok = bool(stats.get("success")) and bool(np.all(np.isfinite(w)))
-        z = self.system.pack(w[self.x_idx].reshape(self.N, self.nx),
-                             w[self.u_idx].reshape(self.N - 1, self.nu), w[self.tf_idx[0]])
-        return ok, float(sol["f"]) if ok else np.inf, int(stats["iter_count"]), elapsed, z
+        return (ok, float(sol["f"]) if ok else np.inf, int(stats["iter_count"]), elapsed, w,
+                np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
 
 
 def compare_solvers(system, P):
-    """Every cold start of every sample of ``P`` by each solver; see (d) in the docstring."""
+    """Every cold start of every sample of ``P`` by each solver, then a warm solve of every
+    sample from its nearest neighbour's best solution (the generator's sweep step), the solvers
+    in turn on each problem (a change of the machine's load hits all alike); see (d) above."""
+    from scipy.spatial import cKDTree
+
     from optimal_control.ocp import Transcription, compile_library
 
+    t0 = time.perf_counter()
+    fatrop_jit = FatropTranscription(system, jit=True)
+    jit_build = time.perf_counter() - t0
     solvers = {"IPOPT": Transcription(system, library=compile_library(system)),
-               "IPOPT-interp": Transcription(system), "FATROP-interp": FatropTranscription(system)}
+               "IPOPT-interp": Transcription(system), "FATROP-interp": FatropTranscription(system),
+               "FATROP-jit": fatrop_jit}
     starts = system.ocp.starts
+    n = len(P)
+    cost = {k: np.full((n, len(starts)), np.inf) for k in solvers}
+    Z = {k: np.full((n, system.trajectory_dim), np.nan) for k in solvers}
+    best = {k: [None] * n for k in solvers}  # (goal, point in the solver's layout, lam_x, lam_g)
+    seconds = dict.fromkeys(solvers, 0.0)
+    iterations = dict.fromkeys(solvers, 0)
+
+    def run(name, tr, x0, goal, z, lam_x=None, lam_g=None, cold_from=None):
+        """One solve: (converged, cost, iterations, seconds, point, lam_x, lam_g)."""
+        if isinstance(tr, FatropTranscription):
+            w0 = tr.stage_wise(cold_from) if cold_from is not None else z
+            return tr.solve(x0, goal, w0, lam_x, lam_g)
+        r = tr.solve(x0, goal, z if cold_from is None else cold_from, lam_x, lam_g)
+        return r.converged, r.cost, r.iterations, r.time, r.z, r.lam_x, r.lam_g
+
+    for i, x0 in enumerate(P):
+        for s, (goal, guess) in enumerate(starts):
+            z0 = solvers["IPOPT"].guess(x0, goal, guess)  # the same initial guess for all
+            for name, tr in solvers.items():
+                ok, c, it, t, w, lx, lg = run(name, tr, x0, goal, None, cold_from=z0)
+                seconds[name] += t
+                iterations[name] += it
+                if ok and c < cost[name][i].min():
+                    best[name][i] = (goal, w, lx, lg)
+                    Z[name][i] = tr.paper(w) if isinstance(tr, FatropTranscription) else w
+                if ok:
+                    cost[name][i, s] = c
     out = {}
     for name, tr in solvers.items():
-        cost = np.full((len(P), len(starts)), np.inf)
-        Z = np.full((len(P), system.trajectory_dim), np.nan)
-        seconds, iterations = 0.0, 0
-        for i, x0 in enumerate(P):
-            for s, (goal, guess) in enumerate(starts):
-                z0 = solvers["IPOPT"].guess(x0, goal, guess)  # the same initial guess for all
-                if name == "FATROP-interp":
-                    ok, c, it, t, z = tr.solve(x0, goal, z0)
-                else:
-                    r = tr.solve(x0, goal, z0)
-                    ok, c, it, t, z = r.converged, r.cost, r.iterations, r.time, r.z
-                seconds += t
-                iterations += it
-                if ok:
-                    cost[i, s] = c
-                    if c <= cost[i].min():
-                        Z[i] = z
-        best = cost.min(axis=1)
-        labels = np.full(len(P), -1)
-        conv = np.isfinite(best)
+        b = cost[name].min(axis=1)
+        labels = np.full(n, -1)
+        conv = np.isfinite(b)
         if conv.any():
-            labels[conv] = system.labels(Z[conv])
-        out[name] = {"seconds": seconds, "solves": cost.size, "iterations": iterations,
-                     "start_converged": float(np.isfinite(cost).mean()), "best": best,
+            labels[conv] = system.labels(Z[name][conv])
+        out[name] = {"seconds": seconds[name], "solves": cost[name].size,
+                     "iterations": iterations[name],
+                     "start_converged": float(np.isfinite(cost[name]).mean()), "best": b,
                      "labels": labels, "codegen": getattr(tr, "library", None) is not None}
+    out["FATROP-jit"]["build_s"] = jit_build
+
+    # warm: sample i from its nearest neighbour j (scaled box) that every solver solved
+    lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
+    scaled = (P - lo) / np.where(hi > lo, hi - lo, 1.0)
+    solved = np.all([np.isfinite(out[k]["best"]) for k in solvers], axis=0)
+    tree = cKDTree(scaled[solved])
+    pool = np.flatnonzero(solved)
+    warm_kinds = {"IPOPT": "IPOPT", "IPOPT-interp": "IPOPT-interp",
+                  "FATROP-interp": "FATROP-interp", "FATROP-jit": "FATROP-jit",
+                  "FATROP-jit-primal": "FATROP-jit"}  # the last: FATROP's cold options
+    warm = {k: {"cost": np.full(n, np.inf), "seconds": 0.0, "iterations": 0, "solves": 0}
+            for k in warm_kinds}
+    for i, x0 in enumerate(P):
+        _, nb = tree.query(scaled[i], k=min(2, len(pool)))
+        others = [j for j in pool[np.atleast_1d(nb)] if j != i]
+        if not others:
+            continue
+        j = others[0]
+        for kind, name in warm_kinds.items():
+            tr = solvers[name]
+            goal, w, lx, lg = best[name][j]
+            if kind == "FATROP-jit-primal":
+                ok, c, it, t, *_ = tr.solve(x0, goal, w)
+            else:
+                ok, c, it, t, *_ = run(name, tr, x0, goal, w, lx, lg)
+            rec = warm[kind]
+            rec["seconds"] += t
+            rec["iterations"] += it
+            rec["solves"] += 1
+            if ok:
+                rec["cost"][i] = c
+    out["warm"] = warm
     return out
 
 
@@ -216,7 +293,8 @@ def print_solvers(name, P, res):
     print(f"{'solver':30s} {'solves/s':>9s} {'vs IPOPT':>9s} {'iter/solve':>10s} "
           f"{'ms/iter':>8s} {'starts conv.':>12s} {'samples conv.':>13s}")
     for key, label in (("IPOPT", "IPOPT (the generator's)"), ("IPOPT-interp", "IPOPT, interpreted"),
-                       ("FATROP-interp", "FATROP, interpreted")):
+                       ("FATROP-interp", "FATROP, interpreted"),
+                       ("FATROP-jit", "FATROP, compiled (JIT)")):
         r = res[key]
         if key == "IPOPT" and not r["codegen"]:
             label = "IPOPT (no gcc: interpreted)"
@@ -225,11 +303,33 @@ def print_solvers(name, P, res):
               f"{r['iterations'] / r['solves']:10.1f} "
               f"{r['seconds'] / max(r['iterations'], 1) * 1e3:8.3f} "
               f"{r['start_converged']:12.3f} {np.isfinite(r['best']).mean():13.3f}")
-    fr = res["FATROP-interp"]["seconds"]
-    print(f"like for like (both interpreted): FATROP / IPOPT solves/s = "
-          f"{res['IPOPT-interp']['seconds'] / fr:.2f}x")
+    print(f"like for like, FATROP / IPOPT solves/s: both interpreted "
+          f"{res['IPOPT-interp']['seconds'] / res['FATROP-interp']['seconds']:.2f}x, both "
+          f"compiled {res['IPOPT']['seconds'] / res['FATROP-jit']['seconds']:.2f}x "
+          f"(FATROP's JIT build, not timed: {res['FATROP-jit']['build_s']:.0f} s per process)")
+    warm = res["warm"]
+    wb = warm["IPOPT"]
+    print(f"warm: each sample from its nearest neighbour's best solution ({wb['solves']} solves "
+          f"each; IPOPT with the multipliers, FATROP primal only: it takes none)")
+    print(f"{'solver':30s} {'solves/s':>9s} {'vs IPOPT':>9s} {'iter/solve':>10s} "
+          f"{'converged':>9s} {'same cost as IPOPT':>18s} {'cheaper':>7s} {'dearer':>6s}")
+    for key, label in (("IPOPT", "IPOPT warm (the generator's)"),
+                       ("IPOPT-interp", "IPOPT warm, interpreted"),
+                       ("FATROP-interp", "FATROP warm, interpreted"),
+                       ("FATROP-jit", "FATROP warm, compiled"),
+                       ("FATROP-jit-primal", "FATROP cold options, compiled")):
+        r = warm[key]
+        rate = r["solves"] / r["seconds"]
+        both = np.isfinite(r["cost"]) & np.isfinite(wb["cost"])
+        c, cb = np.where(both, r["cost"], 0.0), np.where(both, wb["cost"], 0.0)
+        tol = 1e-6 * np.maximum(1.0, np.abs(cb))
+        print(f"{label:30s} {rate:9.1f} {rate / (wb['solves'] / wb['seconds']):8.2f}x "
+              f"{r['iterations'] / max(r['solves'], 1):10.1f} "
+              f"{np.isfinite(c).sum() / max(r['solves'], 1):9.3f} "
+              f"{int((both & (np.abs(c - cb) <= tol)).sum()):>18d} "
+              f"{int((both & (c < cb - tol)).sum()):>7d} {int((both & (c > cb + tol)).sum()):>6d}")
     rows = []
-    for a, b in (("FATROP-interp", "IPOPT"), ("FATROP-interp", "IPOPT-interp")):
+    for a, b in (("FATROP-jit", "IPOPT"), ("FATROP-interp", "IPOPT-interp")):
         ca_, cb = res[a]["best"], res[b]["best"]
         both = np.isfinite(ca_) & np.isfinite(cb)
         tol = 1e-6 * np.maximum(1.0, np.abs(cb))
@@ -326,15 +426,23 @@ def main(argv=None):
     print("\nsystem    n   (c)/(a) samples/s   (c)/(a) solves/s   naive cheaper")
     for r in rows:
         print(f"{r[0]:9s} {r[1]:5d}  {r[8] / r[4]:10.2f}  {r[9] / r[5]:17.2f}   {r[10]}/{r[3]}")
-    print("\nsystem    n  FATROP/IPOPT solves/s (generator's, interpreted)  same cost  same class"
-          "  FATROP cheaper  IPOPT cheaper  starts conv. FATROP/IPOPT")
+    print("\nFATROP vs IPOPT (compiled: FATROP's JIT vs the generator's IPOPT; cold: best of the "
+          "cold starts per sample)")
+    print("system    n  cold solves/s compiled  interpreted  same cost  same class"
+          "  FATROP cheaper  IPOPT cheaper  starts conv. F/I"
+          "  warm solves/s compiled  warm conv. F/I")
     for name, n, res, cmp in solver_rows:
-        sec = {k: res[k]["solves"] / res[k]["seconds"] for k in res}
+        sec = {k: res[k]["solves"] / res[k]["seconds"] for k in res if k != "warm"}
+        w = res["warm"]
+        wsec = {k: w[k]["solves"] / w[k]["seconds"] for k in w}
+        wconv = {k: np.isfinite(w[k]["cost"]).sum() / max(w[k]["solves"], 1) for k in w}
         r = cmp[0]
-        print(f"{name:9s} {n:3d}  {sec['FATROP-interp'] / sec['IPOPT']:10.2f}x "
-              f"{sec['FATROP-interp'] / sec['IPOPT-interp']:10.2f}x {r[3]:>22d}/{r[2]} "
-              f"{r[6]:>7d}/{r[2]} {r[4]:>12d} {r[5]:>14d}   "
-              f"{res['FATROP-interp']['start_converged']:.3f}/{res['IPOPT']['start_converged']:.3f}")
+        print(f"{name:9s} {n:3d}  {sec['FATROP-jit'] / sec['IPOPT']:21.2f}x "
+              f"{sec['FATROP-interp'] / sec['IPOPT-interp']:11.2f}x {r[3]:>7d}/{r[2]} "
+              f"{r[6]:>8d}/{r[2]} {r[4]:>14d} {r[5]:>14d}   "
+              f"{res['FATROP-jit']['start_converged']:.3f}/{res['IPOPT']['start_converged']:.3f}"
+              f" {wsec['FATROP-jit'] / wsec['IPOPT']:21.2f}x "
+              f"{wconv['FATROP-jit']:.3f}/{wconv['IPOPT']:.3f}")
     return 0
 
 
