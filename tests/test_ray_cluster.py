@@ -165,7 +165,8 @@ def test_generate_survives_a_killed_node(cluster, tmp_path):
     run = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
     try:
-        # kill the second node once the run is under way and that node is solving a shard
+        # kill the second node once the run is under way and that node is solving a shard (the
+        # driver is attached to the head: Ray prefers it among the nodes of one host)
         deadline = time.time() + 120
         while time.time() < deadline and run.poll() is None:
             started = any((out / ".work" / "phase-00").glob("shard-*.parquet"))
