@@ -325,7 +325,7 @@ def print_solvers(name, P, res):
         tol = 1e-6 * np.maximum(1.0, np.abs(cb))
         print(f"{label:30s} {rate:9.1f} {rate / (wb['solves'] / wb['seconds']):8.2f}x "
               f"{r['iterations'] / max(r['solves'], 1):10.1f} "
-              f"{np.isfinite(c).sum() / max(r['solves'], 1):9.3f} "
+              f"{np.isfinite(r['cost']).sum() / max(r['solves'], 1):9.3f} "
               f"{int((both & (np.abs(c - cb) <= tol)).sum()):>18d} "
               f"{int((both & (c < cb - tol)).sum()):>7d} {int((both & (c > cb + tol)).sum()):>6d}")
     rows = []
