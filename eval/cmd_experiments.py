@@ -13,15 +13,32 @@ from pathlib import Path
 from eval import args as args_
 from optimal_control.errors import TrajmoeError
 
+RRD_MAGIC = b"RRF"  # the first bytes of every Rerun recording file (then a version)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run an experiment from a config file (any system)",
+        description="Datasets -> the config's models -> validation rollouts (and the oracle's) "
+        "-> a table (.md/.json), figures and an .rrd, for the system the config names. Stages "
+        "are cached in --out: a second run (or one after a kill) reuses what is done. The "
+        "config layout is in eval/config.py; eval/configs/*.toml are examples.",
+    )
+    p.add_argument("config", type=Path, help="experiment config (TOML)")
+    p.add_argument("--out", type=Path, help="output directory [runs/<config name>]")
+    p.add_argument("--workers", type=args_.positive_int, help="processes/threads [the config's]")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_run)
+
     p = sub.add_parser(
         "evaluate",
         help="validation error and rollout success of a trained model",
         description="Predict trajectories for the validation states, track each in MuJoCo with "
         "TVLQR, and report the validation error (Huber δ=1 in raw units, and MSE), the rollout "
         "success count and the oracle's (the exact OCP solutions tracked the same way). Writes "
-        "JSON and Markdown next to the model unless --out is given.",
+        "evaluation.json/.md (and the rollouts, reused by a second run) next to the model "
+        "unless --out is given.",
     )
     p.add_argument("--model", required=True, type=Path, help="model directory (`trajmoe train`)")
     p.add_argument("--data", required=True, type=Path, help="validation dataset directory")
@@ -29,19 +46,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rrd", type=Path, help="also log every failure and some successes here")
     p.add_argument("--workers", type=args_.positive_int, default=2,
                    help="simulation threads [2]")
-    p.add_argument("--control-rate", type=args_.positive_float, default=50.0, help="Hz [50]")
-    p.add_argument("--settle-time", type=args_.nonnegative_float, default=2.0,
-                   help="s after tf [2]")
+    p.add_argument("--control-rate", type=args_.positive_float,
+                   help="Hz [the system's tracking settings]")
+    p.add_argument("--settle-time", type=args_.nonnegative_float,
+                   help="s after tf [the system's tracking settings]")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser(
         "reproduce",
         help="run one of the paper's experiments end to end",
-        description="pendulum: dataset -> the nine models of Table I -> 1000 validation "
-        "rollouts each -> table1.md/json, figures, .rrd. vehicle: MoE custom, k-means 5/10/20 "
-        "and SNN on the vehicle -> vehicle.md/json. Stages are cached in --out: a second run "
-        "(or one after a kill) reuses what is done.",
+        description="pendulum: the shipped config eval/configs/pendulum.toml (Table I: nine "
+        "models, 1000 validation rollouts each -> table1.md/json, figures, .rrd); vehicle: "
+        "eval/configs/vehicle.toml (-> vehicle.md/json); both are `trajmoe run` of that config. "
+        "rl: the PPO baseline of eval/configs/rl.toml. Stages are cached in --out.",
     )
     p.add_argument("experiment", choices=("pendulum", "vehicle", "rl"))
     p.add_argument("--out", type=Path, help="output directory [runs/<experiment>]")
@@ -50,19 +68,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=args_.positive_int,
                    help="processes/threads [the config's, 2]")
     p.add_argument("--moe", type=Path, metavar="DIR",
-                   help="rl only: the vehicle MoE whose success is shown beside PPO's "
-                   "[runs/vehicle/models/moe-custom, from `trajmoe reproduce vehicle`, if there]")
+                   help="rl only: the MoE whose success is shown beside PPO's [the rl config's "
+                   "moe_model, if there]")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser(
         "view",
         help="open a .rrd file in the Rerun viewer",
-        description="Open FILE in the Rerun viewer (`rerun FILE`). Without a display, prints "
-        "how to view it elsewhere.",
+        description="Open FILE (a Rerun .rrd recording) in the Rerun viewer (`rerun FILE`). "
+        "Without a display, prints how to view it elsewhere.",
     )
     p.add_argument("file", type=Path)
     p.set_defaults(func=cmd_view)
+
+
+def cmd_run(args) -> int:
+    from eval.config import config_path
+    from eval.reproduce import run_config
+
+    config_path(args.config)  # a missing config is an error before --out is made
+    out = args_.writable_dir(args.out or Path("runs") / args.config.stem, "--out")
+    run_config(args.config, out, workers=args.workers, quiet=args.quiet)
+    return 0
 
 
 def cmd_reproduce(args) -> int:
@@ -70,8 +98,6 @@ def cmd_reproduce(args) -> int:
 
     if args.n is not None and args.n < 1:
         raise TrajmoeError(f"--n must be >= 1, got {args.n}")
-    if args.workers is not None and args.workers < 1:
-        raise TrajmoeError(f"--workers must be >= 1, got {args.workers}")
     out = args.out or Path("runs") / args.experiment
     if args.experiment == "rl" and args.n is not None:
         raise TrajmoeError("--n does not apply to `reproduce rl` (its budgets are per region; "
@@ -80,34 +106,30 @@ def cmd_reproduce(args) -> int:
         raise TrajmoeError("--moe applies to `reproduce rl` only")
     if args.moe is not None and not (args.moe / "model.json").is_file():
         raise TrajmoeError(f"--moe {args.moe}: no saved model there (no model.json)")
+    if args.experiment == "pendulum" and args.n is not None:
+        raise TrajmoeError("--n applies to the vehicle only (Table I uses the 61 x 21 grid)")
     args_.writable_dir(out, "--out")
     if args.experiment == "pendulum":
-        if args.n is not None:
-            raise TrajmoeError("--n applies to the vehicle only (Table I uses the 61 x 21 grid)")
         reproduce.reproduce_pendulum(out, workers=args.workers, quiet=args.quiet)
     elif args.experiment == "vehicle":
         reproduce.reproduce_vehicle(out, n=args.n, workers=args.workers, quiet=args.quiet)
     else:
-        from eval.rl import reproduce_rl
+        from eval.rl import reproduce_rl_config
 
-        moe = args.moe
-        default = Path("runs") / "vehicle" / "models" / "moe-custom"
-        if moe is None and (default / "model.json").is_file():
-            moe = default
-        if moe is None and not args.quiet:
-            print(f"no vehicle MoE at {default} (run `trajmoe reproduce vehicle` or pass "
-                  "--moe DIR): the MoE column stays empty", flush=True)
-        reproduce_rl(out, quiet=args.quiet, moe_dir=moe, workers=args.workers or 2)
+        reproduce_rl_config("rl", out, moe_dir=args.moe, workers=args.workers,
+                            quiet=args.quiet)
     return 0
 
 
 def cmd_evaluate(args) -> int:
-    import numpy as np
+    import dataclasses
 
-    from eval.experiment import huber, json_dump_atomic, mse
+    from eval.config import make_tracker
+    from eval.evaluation import Oracle, evaluate, logged_rollouts
+    from eval.report import write_table
     from moe import ModelFileError, load_model
     from optimal_control.dataset import load_dataset
-    from tracking import Tracker, log_rollouts
+    from tracking import log_rollouts
 
     try:
         model = load_model(args.model)
@@ -122,41 +144,45 @@ def cmd_evaluate(args) -> int:
         raise TrajmoeError(
             f"model {args.model} maps {model.n_features_in_} -> {model.n_outputs_} but "
             f"{system.name} needs {system.nx} -> {system.trajectory_dim}")
-    tracker = Tracker(system, control_rate=args.control_rate, settle_time=args.settle_time)
+    flags = {"control_rate": args.control_rate, "settle_time": args.settle_time}
+    settings = dataclasses.replace(system.tracking,
+                                   **{k: v for k, v in flags.items() if v is not None})
+    tracker = make_tracker(system, settings)
     conv = val.converged
-    Zhat = model.predict(val.P)
-    res = tracker.rollout_batch(val.P, Zhat, workers=args.workers)
-    oracle = tracker.rollout_batch(val.P[conv], val.Z[conv], workers=args.workers)
-    result = {
-        "model": str(args.model), "data": str(args.data), "system": system.name,
-        "validation_error": huber(Zhat[conv], val.Z[conv]), "mse": mse(Zhat[conv], val.Z[conv]),
-        "success": res.n_success, "n": len(val), "oracle_success": oracle.n_success,
-        "reasons": res.counts(), "tracker": tracker.settings(),
+    key = {"validation": val.manifest_hash}
+    cache = out / "rollouts"
+    ev = evaluate(model, val.P, tracker, exact=val.Z, exact_mask=conv, workers=args.workers,
+                  cache=cache / "model.npz", key={**key, "model": model.metadata_})
+    oracle = evaluate(Oracle(val.Z[conv]), val.P[conv], tracker, workers=args.workers,
+                      cache=cache / "oracle.npz", key={**key, "model": "oracle"})
+    row = {
+        "id": args.model.name, "model": str(args.model), "data": str(args.data),
+        "system": system.name, "validation_error": ev.validation_error, "mse": ev.mse,
+        "success": ev.n_success, "n": ev.n, "oracle_success": oracle.n_success,
+        "reasons": ev.rollouts.counts(), "tracker": tracker.settings(),
     }
     if args.rrd:  # before the reports, so a failure leaves nothing half-written
-        fail = np.flatnonzero(~res.success)
-        ok = np.flatnonzero(res.success)[:5]
-        log_rollouts(args.rrd, system, res, ids=np.sort(np.concatenate([fail, ok])),
-                     tracker=tracker, workers=args.workers)
-    json_dump_atomic(result, out / "evaluation.json")
-    md = (f"# Evaluation of {args.model}\n\n| metric | value |\n|---|---|\n"
-          f"| validation error (Huber) | {result['validation_error']:.4f} |\n"
-          f"| MSE | {result['mse']:.4f} |\n"
-          f"| success | {result['success']}/{result['n']} |\n"
-          f"| oracle success | {result['oracle_success']}/{result['n']} |\n")
-    tmp = out / "evaluation.md.tmp"
-    tmp.write_text(md)
-    os.replace(tmp, out / "evaluation.md")
+        logged = logged_rollouts({args.model.name: ev.rollouts}, failures=len(ev.rollouts),
+                                 successes=5, seed=0)
+        if logged is not None:
+            log_rollouts(args.rrd, system, logged[0], labels=logged[1], tracker=tracker,
+                         workers=args.workers)
+    _, md = write_table([row], out, "evaluation", title=f"Evaluation of {args.model}")
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(row, indent=2))
     else:
-        print(md)
+        print(md.read_text())
     return 0
 
 
 def cmd_view(args) -> int:
     if not args.file.is_file():
         raise TrajmoeError(f"no such file {args.file}")
+    with open(args.file, "rb") as fh:
+        magic = fh.read(len(RRD_MAGIC))
+    if magic != RRD_MAGIC:
+        raise TrajmoeError(f"{args.file} is not a Rerun recording (.rrd files start with "
+                           f"{RRD_MAGIC!r}); pass an .rrd written by trajmoe")
     viewer = shutil.which("rerun")
     has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
                        or sys.platform in ("darwin", "win32"))

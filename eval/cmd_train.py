@@ -18,9 +18,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "train",
         help="fit an SNN or a mixture of experts on a dataset",
         description="Fit a model on the converged samples of a dataset (`trajmoe generate`) and "
-        "save it with its scalers, settings, seed and the dataset's hash. Sizes default to the "
-        "paper's for the system (pendulum: SNN (300,), classifier (50,), regressors (20,); "
-        "vehicle: SNN (200, 200), classifier (500,), regressors scaled:500).",
+        "save it with its scalers, settings, seed and the dataset's hash. Network sizes default "
+        "to those of the system's shipped experiment config (eval/configs/<system>.toml: its "
+        "first row of the kind), else to the estimator's defaults; the sizes used are "
+        "printed.",
     )
     p.add_argument("--data", required=True, type=Path, help="training dataset directory")
     p.add_argument("--out", required=True, type=Path, help="model directory to write")
@@ -53,11 +54,56 @@ def _widths(text: str | None, flag: str):
         raise TrajmoeError(f"{flag} must be comma-separated ints, got {text!r}") from None
 
 
+SIZE_FLAGS = {"snn": (("hidden", "--hidden"),),
+              "moe": (("classifier_hidden", "--classifier-hidden"),
+                      ("regressor_hidden", "--regressor-hidden"))}
+
+
+def _check_flags_fit_the_model(args) -> None:
+    other = "moe" if args.model == "snn" else "snn"
+    for key, flag in SIZE_FLAGS[other]:
+        if getattr(args, key) is not None:
+            takes = " and ".join(f for _, f in SIZE_FLAGS[args.model])
+            raise TrajmoeError(f"{flag} sets a size of --model {other}; --model {args.model} "
+                               f"takes {takes}")
+    if args.model == "snn" and args.k is not None:
+        raise TrajmoeError("--k (number of experts) applies to --model moe only")
+
+
+def default_sizes(system, kind: str) -> tuple[dict, str]:
+    """(network sizes, where they come from): the first ``kind`` row of the system's shipped
+    experiment config (eval/configs/<system>.toml), else the estimator's defaults."""
+    from eval.config import ExperimentConfig, config_path
+    from moe import SNN, MoE
+
+    keys = [k for k, _ in SIZE_FLAGS[kind]]
+    try:
+        path = config_path(system.name)
+    except TrajmoeError:
+        path = None
+    if path is not None:
+        cfg = ExperimentConfig.load(path)
+        row = next((m.params for m in cfg.models if m.model == kind), None)
+        if row is not None:
+            est = (SNN() if kind == "snn" else MoE()).get_params()
+            return {k: row.get(k, est[k]) for k in keys}, str(path)
+    est = (SNN() if kind == "snn" else MoE()).get_params()
+    return {k: est[k] for k in keys}, "the estimator's defaults"
+
+
+def _show(v) -> str:
+    return v if isinstance(v, str) else "(" + ", ".join(map(str, v)) + ")"
+
+
 def cmd_train(args) -> int:
-    from eval.experiment import ExperimentConfig, ModelSpec, fit_or_load
+    import sys
+
+    from eval.config import ModelSpec
+    from eval.experiment import fit_or_load
     from moe import MoEError
     from optimal_control.dataset import load_dataset
 
+    _check_flags_fit_the_model(args)
     if args.out.exists() and not args.overwrite:
         raise TrajmoeError(f"{args.out} exists; pass --overwrite to replace it")
     if args.out.exists() and not (args.out / "model.json").is_file():
@@ -66,25 +112,21 @@ def cmd_train(args) -> int:
     args_.writable_dir(args.out.parent, "the directory of --out")
     if args.k is not None and args.k < 1:
         raise TrajmoeError(f"--k must be >= 1, got {args.k}")
+    widths = {key: _widths(getattr(args, key), flag) for key, flag in SIZE_FLAGS[args.model]}
     train = load_dataset(args.data)
     system = train.system
-    try:
-        defaults = ExperimentConfig.load(system.name).models
-    except TrajmoeError:
-        defaults = []
-    base = next((m.params for m in defaults if m.model == args.model), {})
-    params = {k: v for k, v in base.items() if k in ("hidden", "classifier_hidden",
-                                                     "regressor_hidden")}
+    params, source = default_sizes(system, args.model)
+    given = {k: v for k, v in widths.items() if v is not None}
+    params.update(given)
     if args.model == "moe":
         params.update(clustering=args.clustering, k=args.k or system.n_experts,
                       retrain=args.retrain, eps=args.eps)
-    for key, flag in (("hidden", "--hidden"), ("classifier_hidden", "--classifier-hidden"),
-                      ("regressor_hidden", "--regressor-hidden")):
-        w = _widths(getattr(args, key), flag)
-        if w is not None:
-            params[key] = w
     if args.max_epochs is not None:
         params["max_epochs"] = args.max_epochs
+    shown = ", ".join(f"{k} {_show(params[k])}" for k, _ in SIZE_FLAGS[args.model])
+    origin = "flags" if len(given) == len(widths) else \
+        (f"{source}" if not given else f"flags and {source}")
+    print(f"{args.model} sizes: {shown} (from {origin})", file=sys.stderr, flush=True)
     params["verbose"] = True
     spec = ModelSpec(id=args.out.name, model=args.model, params=params)
     t0 = time.perf_counter()
@@ -93,7 +135,8 @@ def cmd_train(args) -> int:
     except MoEError as exc:
         raise TrajmoeError(str(exc)) from None
     summary = {"model": str(args.out), "kind": args.model, "samples": int(train.converged.sum()),
-               "seconds": round(time.perf_counter() - t0, 1)}
+               "seconds": round(time.perf_counter() - t0, 1),
+               **{k: params[k] for k, _ in SIZE_FLAGS[args.model]}}
     if args.model == "moe":
         summary["experts"] = model.n_experts
         summary["classifier_held_out_accuracy"] = model.classifier_accuracy_

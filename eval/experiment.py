@@ -1,5 +1,5 @@
-"""One experiment, top to bottom: datasets -> models -> validation rollouts -> tables, figures,
-an .rrd.
+"""One experiment, top to bottom: datasets -> models -> validation rollouts -> a table,
+figures and an .rrd, for any system and any config (``trajmoe run CONFIG.toml``).
 
 Every stage is cached under the output directory, so a second run (or a run after a kill) reuses
 what is done: datasets resume shard by shard, a model directory that loads is not retrained, and
@@ -8,133 +8,56 @@ rollout results are stored per model.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
+import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
-from importlib.resources import files
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from eval.config import ExperimentConfig, ModelSpec
+from eval.evaluation import Evaluation, Oracle, evaluate, huber, logged_rollouts, mse
 from optimal_control.errors import TrajmoeError
 from optimal_control.registry import get_system
 from optimal_control.system import System
 
-
-# -- configuration -------------------------------------------------------------------------
-@dataclass
-class ModelSpec:
-    id: str
-    model: str  # "snn" | "moe"
-    params: dict[str, Any]
-    paper: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass
-class ExperimentConfig:
-    system: str
-    seed: int
-    workers: int
-    validation_n: int | None
-    train_n: int | None
-    control_rate: float
-    settle_time: float
-    successes_logged: int
-    failures_logged: int
-    models: list[ModelSpec]
-    source: str = ""
-
-    @classmethod
-    def load(cls, name_or_path: str, **overrides) -> ExperimentConfig:
-        """A config by name (``eval/configs/<name>.toml``) or path; ``overrides`` (not None)
-        replace its fields, as the CLI's flags do."""
-        path = Path(name_or_path)
-        if not path.suffix:
-            path = Path(str(files("eval.configs") / f"{name_or_path}.toml"))
-        if not path.is_file():
-            raise TrajmoeError(f"no experiment config {name_or_path!r} (looked for {path})")
-        try:
-            raw = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise TrajmoeError(f"config {path} is not valid TOML: {exc}") from None
-        defaults = raw.get("defaults", {})
-        models = []
-        for m in raw.get("models", []):
-            m = dict(m)
-            kind = m.pop("model")
-            mid = m.pop("id")
-            paper = m.pop("paper", {})
-            params = {**defaults.get(kind, {}), **m}
-            models.append(ModelSpec(mid, kind, params, paper))
-        cfg = cls(
-            system=raw["system"],
-            seed=int(raw.get("seed", 0)),
-            workers=int(raw.get("workers", 2)),
-            validation_n=raw.get("data", {}).get("validation_n"),
-            train_n=raw.get("data", {}).get("train_n"),
-            control_rate=float(raw.get("tracking", {}).get("control_rate", 50.0)),
-            settle_time=float(raw.get("tracking", {}).get("settle_time", 2.0)),
-            successes_logged=int(raw.get("rerun", {}).get("successes_logged", 5)),
-            failures_logged=int(raw.get("rerun", {}).get("failures_logged", 100)),
-            models=models,
-            source=str(path),
-        )
-        return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
-
-
-# -- metrics -------------------------------------------------------------------------------
-def huber(pred: np.ndarray, target: np.ndarray, delta: float = 1.0) -> float:
-    """Huber loss in raw units, averaged over dimensions and samples (the authors' metric)."""
-    d = np.abs(np.asarray(pred) - np.asarray(target))
-    return float(np.mean(np.where(d < delta, 0.5 * d**2, delta * (d - 0.5 * delta))))
-
-
-def mse(pred: np.ndarray, target: np.ndarray) -> float:
-    return float(np.mean((np.asarray(pred) - np.asarray(target)) ** 2))
+__all__ = ["ExperimentConfig", "ModelSpec", "huber", "mse", "run_experiment", "fit_or_load"]
 
 
 # -- stages ----------------------------------------------------------------------------------
-LABELINGS = ("expert", "expert+cusp")
+def check_labelings(cfg: ExperimentConfig, system: System) -> None:
+    """Every custom MoE's ``labels`` is a labeling of the system (before any work)."""
+    for spec in cfg.models:
+        if spec.labeling is not None and spec.labeling not in system.labeling_names:
+            raise TrajmoeError(
+                f"{cfg.source}: model {spec.id!r}: system {system.name!r} has no labeling "
+                f"{spec.labeling!r} (known: {', '.join(system.labeling_names)})")
 
 
-def custom_labels(spec: ModelSpec, train, mask: np.ndarray) -> np.ndarray | None:
-    """The labels a ``custom`` MoE trains on: the System's expert labels, or with
-    ``labels = "expert+cusp"`` each class split by whether v changes sign along the trajectory
-    (a second discontinuity inside the vehicle's classes). A split part with fewer than 2 samples
-    stays in its class; labels are renumbered 0..k-1 in order."""
-    if spec.model != "moe" or spec.params.get("clustering", "custom") != "custom":
+def custom_labels(spec: ModelSpec, system: System, train, mask: np.ndarray) -> np.ndarray | None:
+    """The labels a ``custom`` MoE trains on: ``system.labels`` of the converged training
+    solutions under the row's labeling (``labels``, default the expert labels), renumbered
+    0..k-1 in order; None for the other rows."""
+    if spec.labeling is None:
         return None
-    labels = np.asarray(train.labels[mask], dtype=np.int64)
-    kind = spec.params.get("labels", "expert")
-    if kind not in LABELINGS:
-        raise TrajmoeError(f"model {spec.id!r}: labels must be one of {LABELINGS}, got {kind!r}")
-    if kind == "expert+cusp":
-        split = labels * 2 + np.asarray(train.meta["cusp"][mask], dtype=np.int64)
-        counts = np.bincount(split, minlength=2 * (labels.max() + 1))
-        labels = np.where(counts[split] >= 2, split, labels * 2)
+    labels = system.labels(train.Z[mask], spec.labeling)
     return np.unique(labels, return_inverse=True)[1].astype(np.int64)
 
 
 def build_model(spec: ModelSpec, system: System, seed: int, n_experts: int | None = None):
+    """The unfitted estimator of ``spec`` (parameters the row does not set: the estimator's
+    defaults; a MoE's ``k``: the number of classes of its labels, else the system's)."""
     from moe import SNN, MoE
 
-    p = dict(spec.params)
+    p = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.params.items()}
     p.pop("labels", None)
     if spec.model == "snn":
-        return SNN(hidden=tuple(p.pop("hidden", (300,))), random_state=seed, **p)
-    if spec.model == "moe":
-        clustering = p.pop("clustering", "custom")
-        k = int(p.pop("k", n_experts or system.n_experts))
-        for key in ("classifier_hidden", "regressor_hidden"):
-            if isinstance(p.get(key), list):
-                p[key] = tuple(p[key])
-        return MoE(k, clustering=clustering, random_state=seed, **p)
-    raise TrajmoeError(f"model {spec.id!r}: unknown kind {spec.model!r} (use 'snn' or 'moe')")
+        return SNN(random_state=seed, **p)
+    k = int(p.pop("k", n_experts or system.n_experts))
+    return MoE(k, random_state=seed, **p)
 
 
 def fit_or_load(spec: ModelSpec, system: System, train, model_dir: Path, seed: int,
@@ -146,7 +69,7 @@ def fit_or_load(spec: ModelSpec, system: System, train, model_dir: Path, seed: i
 
     cls = SNN if spec.model == "snn" else MoE
     mask = train.converged
-    labels = custom_labels(spec, train, mask)
+    labels = custom_labels(spec, system, train, mask)
     key = _spec_key(spec, seed, labels)
     stale = model_dir.exists()
     if stale and not overwrite:
@@ -234,47 +157,6 @@ def json_dump_atomic(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-# -- rollouts, cached ----------------------------------------------------------------------
-_RESULT_ARRAYS = ("final_state", "error", "success", "reason", "steps", "horizon", "x0", "Z",
-                  "tf")
-
-
-def save_rollouts(path: Path, res, key: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **{k: np.asarray(getattr(res, k)) for k in _RESULT_ARRAYS},
-             meta=np.asarray(json.dumps({"key": key, "system_name": res.system_name,
-                                         "control_period": res.control_period,
-                                         "settings": res.settings})))
-    os.replace(tmp, path)
-
-
-def load_rollouts(path: Path, key: dict):
-    """Cached RolloutResults at ``path`` if computed with ``key``, else None."""
-    from tracking import RolloutResults
-
-    if not path.is_file():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            meta = json.loads(str(f["meta"]))
-            if meta["key"] != key:
-                return None
-            arrays = {k: f[k] for k in _RESULT_ARRAYS}
-    except (OSError, ValueError, KeyError):
-        return None  # unreadable cache: recompute
-    return RolloutResults(system_name=meta["system_name"], control_period=meta["control_period"],
-                          settings=meta["settings"], **arrays)
-
-
-def cached_rollouts(path: Path, key: dict, run):
-    res = load_rollouts(path, key)
-    if res is None:
-        res = run()
-        save_rollouts(path, res, key)
-    return res
-
-
 # -- the experiment ------------------------------------------------------------------------
 @dataclass
 class ExperimentResult:
@@ -288,110 +170,99 @@ class ExperimentResult:
 
 def _stage(msg: str, quiet: bool) -> None:
     if not quiet:
-        import sys
-
         print(f"[trajmoe] {msg}", file=sys.stderr, flush=True)
 
 
-def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
-                   make_figures=None, notes=None) -> ExperimentResult:
-    """Datasets -> the config's models -> validation rollouts -> ``<system>`` table, figures and
-    an .rrd of every failure plus a sample of successes. Stages already done are reused."""
+def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> ExperimentResult:
+    """Datasets -> the config's models -> validation rollouts (and the oracle's) -> the table
+    (``<report name>.md/.json``), figures and an .rrd of every failure plus a sample of
+    successes. Stages already done are reused."""
     from tqdm import tqdm
 
+    from eval.report import experiment_notes, format_table, write_table
     from optimal_control.generate import generate
-    from tracking import Tracker, log_rollouts
+    from tracking import log_rollouts
 
     t_start = time.perf_counter()
     system = get_system(cfg.system)
+    check_labelings(cfg, system)
+    tracker = cfg.tracker(system)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _stage(f"{system.name}: datasets in {out / 'data'}", quiet)
-    train = generate(cfg.system, str(out / "data" / "train"), split="train", n=cfg.train_n,
+    train = generate(cfg.system, str(out / "data" / "train"), split="train", n=cfg.data.train_n,
                      seed=cfg.seed, workers=cfg.workers, progress=not quiet)
     val = generate(cfg.system, str(out / "data" / "validation"), split="validation",
-                   n=cfg.validation_n, seed=cfg.seed, workers=cfg.workers, progress=not quiet)
-    n_val = len(val)
+                   n=cfg.data.validation_n, seed=cfg.seed, workers=cfg.workers,
+                   progress=not quiet)
     conv = val.converged
-    tracker = Tracker(system, control_rate=cfg.control_rate, settle_time=cfg.settle_time)
-    track_key = {"tracker": tracker.settings(), "validation": val.manifest_hash}
 
-    def rollouts(name: str, X0, Z, key):
-        bar = tqdm(total=len(X0), desc=f"rollouts {name}", unit="rollout", disable=quiet,
+    def rollouts(name: str, source, states, key: dict) -> Evaluation:
+        bar = tqdm(total=len(states), desc=f"rollouts {name}", unit="rollout", disable=quiet,
                    leave=False)
-        done = [0]
 
         def tick(k):
-            bar.update(k - done[0])
-            done[0] = k
+            bar.update(k - bar.n)
 
         try:
-            return cached_rollouts(out / "rollouts" / f"{name}.npz", {**track_key, **key},
-                                   lambda: tracker.rollout_batch(X0, Z, workers=cfg.workers,
-                                                                 progress=tick))
+            return evaluate(source, states, tracker, exact=val.Z, exact_mask=conv,
+                            cache=out / "rollouts" / f"{name}.npz",
+                            key={"validation": val.manifest_hash, **key},
+                            workers=cfg.workers, progress=tick)
         finally:
             bar.close()
 
     _stage(f"oracle: tracking the {int(conv.sum())} exact solutions", quiet)
-    oracle = rollouts("oracle", val.P[conv], val.Z[conv], {"model": "oracle"})
-    oracle_success = oracle.n_success
+    oracle = rollouts("oracle", Oracle(val.Z[conv]), val.P[conv], {"model": "oracle"})
     fit_all(cfg, system, train, out / "models", quiet=quiet)
-    rows, predictions, results, models = [], {}, {}, {}
+    rows, results, models = [], {}, {}
     for spec in cfg.models:
         _stage(f"model {spec.id}", quiet)
         model, _ = fit_or_load(spec, system, train, out / "models" / spec.id, cfg.seed)
-        Zhat = model.predict(val.P)
-        res = rollouts(spec.id, val.P, Zhat, {"model": model.metadata_})
-        predictions[spec.id], results[spec.id], models[spec.id] = Zhat, res, model
+        ev = rollouts(spec.id, model, val.P, {"model": model.metadata_})
+        results[spec.id], models[spec.id] = ev.rollouts, model
         rows.append({
             "id": spec.id,
-            "validation_error": huber(Zhat[conv], val.Z[conv]),
-            "mse": mse(Zhat[conv], val.Z[conv]),
-            "success": res.n_success,
-            "n": n_val,
-            "oracle_success": oracle_success,
+            "validation_error": ev.validation_error,
+            "mse": ev.mse,
+            "success": ev.n_success,
+            "n": ev.n,
+            "oracle_success": oracle.n_success,
             "paper_validation_error": spec.paper.get("validation_error"),
             "paper_success": spec.paper.get("success"),
             "paper_n": spec.paper.get("n"),
-            "reasons": res.counts(),
+            "reasons": ev.rollouts.counts(),
             "fit_seconds": model.metadata_.get("fit_seconds"),
             "classifier_accuracy": getattr(model, "classifier_accuracy_", None),
         })
 
-    files: dict[str, str] = {}
     _stage("figures and Rerun log", quiet)
-    if make_figures is not None:
-        files.update(make_figures(system=system, train=train, val=val, models=models,
-                                  results=results, out=out))
     from eval import figures
 
+    files = figures.system_figures(cfg, system, train, models, out)
     files["success"] = str(figures.success_bars(rows, out / "success.png",
                                                 title=f"{system.name}: rollout success"))
     files["final_errors"] = str(figures.final_state_errors(
-        {"oracle": oracle.error, **{k: r.error for k, r in results.items()}},
+        {"oracle": oracle.rollouts.error, **{k: r.error for k, r in results.items()}},
         system.success_tolerance, out / "final_state_error.png"))
-    # every failure and a sample of successes per model, one subtree per rollout
-    sel_parts, labels = [], []
-    rng = np.random.default_rng(cfg.seed)
-    for mid, res in results.items():
-        fail = np.flatnonzero(~res.success)
-        if len(fail) > cfg.failures_logged:
-            fail = rng.choice(fail, size=cfg.failures_logged, replace=False)
-        ok = np.flatnonzero(res.success)
-        ok = rng.choice(ok, size=min(cfg.successes_logged, len(ok)), replace=False) \
-            if len(ok) else ok
-        idx = np.sort(np.concatenate([fail, ok]))
-        sel_parts.append(res.select(idx))
-        labels += [f"{mid}/{i:04d}_{res.reason[i]}" for i in idx]
-    if sel_parts:
-        from tracking import RolloutResults
-
-        combined = RolloutResults.concatenate(sel_parts)
-        files["rrd"] = log_rollouts(out / f"{system.name}_rollouts.rrd", system, combined,
-                                    labels=labels, tracker=tracker, workers=cfg.workers)
-    seconds = time.perf_counter() - t_start
+    logged = logged_rollouts(results, failures=cfg.rerun.failures_logged,
+                             successes=cfg.rerun.successes_logged, seed=cfg.seed)
+    if logged is not None:
+        files["rrd"] = log_rollouts(out / f"{system.name}_rollouts.rrd", system, logged[0],
+                                    labels=logged[1], tracker=tracker, workers=cfg.workers)
     confidence = {mid: float(m.predict_proba(val.P).max(axis=1).mean())
                   for mid, m in models.items() if hasattr(m, "predict_proba")}
-    return ExperimentResult(rows=rows, out=out, files=files, seconds=seconds,
-                            errors={k: r.error for k, r in results.items()},
-                            gate_confidence=confidence)
+    result = ExperimentResult(rows=rows, out=out, files=files, seconds=0.0,
+                              errors={k: r.error for k, r in results.items()},
+                              gate_confidence=confidence)
+    notes = experiment_notes(cfg, system, train, models, result)
+    result.seconds = time.perf_counter() - t_start
+    notes += ["", f"Wall time of this run: {result.seconds:.0f} s (cached stages are reused)."]
+    name = cfg.report.name or system.name
+    js, md = write_table(rows, out, name, notes=notes,
+                         title=cfg.report.title or f"{system.name}: rollout success")
+    result.files.update(table_json=str(js), table_md=str(md))
+    if not quiet:
+        print(format_table(rows))
+        print(f"\nwrote {md}, {js} and figures/.rrd in {out} ({result.seconds:.0f} s)")
+    return result

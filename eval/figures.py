@@ -78,3 +78,46 @@ def success_bars(rows: list[dict], path: Path, *, title: str) -> Path:
     ax.set_title(title)
     ax.legend(loc="lower right")
     return _save(fig, path)
+
+
+def system_figures(cfg, system, train, models: dict, out: Path) -> dict[str, str]:
+    """The figures ``system.figures`` asks for (none when it is None), over its parameter plane
+    (the other parameters at the middle of the sampling box):
+
+    - ``fig1_theta_f.png``: the predicted final value of state ``final_state`` (divided by
+      ``final_scale``) of the config's first SNN row and first custom MoE row (paper Fig. 1b/d);
+    - ``fig1c_clusters.png``: the training states coloured by the system's expert labels and by
+      each MoE row's own labels, one panel per distinct labeling (paper Fig. 1c).
+    """
+    spec = system.figures
+    if spec is None:
+        return {}
+    files = {}
+    i, j = spec.plane
+    names = system.state_names
+    xlabel, ylabel = f"{names[i]}0", f"{names[j]}0"
+    lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
+    if spec.final_state is not None:
+        a, b = np.linspace(lo[i], hi[i], 181), np.linspace(lo[j], hi[j], 81)
+        A, B = np.meshgrid(a, b)
+        grid = np.tile((lo + hi) / 2, (A.size, 1))
+        grid[:, i], grid[:, j] = A.ravel(), B.ravel()
+        index = (system.n_knots - 1) * system.nx + spec.final_state  # in the trajectory vector
+        first_snn = next((m.id for m in cfg.models if m.model == "snn"), None)
+        first_custom = next((m.id for m in cfg.models if m.clustering == "custom"), None)
+        maps = {mid: models[mid].predict(grid)[:, index].reshape(B.shape) / spec.final_scale
+                for mid in (first_snn, first_custom) if mid in models}
+        if maps:
+            files["theta_f"] = str(predicted_state_map(
+                (a, b), maps, out / "fig1_theta_f.png", xlabel=xlabel, ylabel=ylabel,
+                what=spec.final_label or f"{names[spec.final_state]}f"))
+    labelings = {"custom (expert labels)": train.labels[train.converged]}
+    for mid, model in models.items():
+        labels = getattr(model, "labels_", None)
+        if labels is not None and not any(np.array_equal(labels, seen)
+                                          for seen in labelings.values()):
+            labelings[mid] = labels
+    files["clusters"] = str(clustered_samples(
+        train.P[train.converged][:, [i, j]], labelings, out / "fig1c_clusters.png",
+        xlabel=xlabel, ylabel=ylabel))
+    return files

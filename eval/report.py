@@ -6,6 +6,10 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+
+TOLERANCES = (0.5, 1.0, 2.0, 5.0)  # multiples of the system's success tolerance
+
 COLUMNS = ("id", "validation_error", "mse", "success", "n", "oracle_success",
            "paper_validation_error", "paper_success")
 
@@ -61,3 +65,93 @@ def format_table(rows: list[dict]) -> str:
             f"{_paper_success(r):>11}"
         )
     return "\n".join(out)
+
+
+# -- the notes under an experiment's table ----------------------------------------------------
+def experiment_notes(cfg, system, train, models: dict, result) -> list[str]:
+    """What the table's numbers mean, where they differ from the paper and why, their
+    sensitivity to the success tolerance, and each clustering against the expert classes."""
+    rows, tol = result.rows, system.success_tolerance
+    kinds = {spec.id: spec for spec in cfg.models}
+    notes = [
+        f"Validation: {rows[0]['n']} seeded initial states; oracle = tracking the exact OCP "
+        f"solutions ({rows[0]['oracle_success']} succeed). Validation error: Huber (δ = 1) in "
+        f"raw units averaged over the {system.trajectory_dim} dimensions, on the converged "
+        f"validation samples. Success: the tracked final state within {tol:g} of a goal (the "
+        f"system's success error over ({', '.join(system.state_names)})).",
+    ]
+    custom = next((r for r in rows if kinds[r["id"]].clustering == "custom"), None)
+    if custom and custom.get("classifier_accuracy") is not None:
+        notes.append(f"MoE {custom['id']} classifier held-out accuracy: "
+                     f"{custom['classifier_accuracy']:.4f}.")
+    diffs = difference_notes(rows, result, tol, kinds)
+    if diffs:
+        notes += ["", "## Where we differ from the paper", "", *diffs]
+    notes += ["", "## Sensitivity to the success tolerance", "",
+              f"Successes of the same rollouts judged at other tolerances (ours is {tol:g}):",
+              "", *tolerance_table(result, tol)]
+    clustered = [mid for mid, spec in kinds.items()
+                 if spec.model == "moe" and spec.clustering not in ("custom", "random")]
+    if clustered:
+        expert = train.labels[train.converged]
+        names = [g.name for g in system.ocp.goals] if expert.max() < len(system.ocp.goals) \
+            else [f"class {c}" for c in range(int(expert.max()) + 1)]
+        notes += ["", "## Clusters against the expert classes"]
+        for mid in clustered:
+            notes += ["", f"### {mid}: clusters against the expert classes", "",
+                      contingency(models[mid].labels_, expert, names)]
+    return notes
+
+
+def difference_notes(rows: list[dict], result, tol: float, kinds: dict) -> list[str]:
+    """One line per row whose success differs from the paper's by more than 1% of n: how its
+    rollouts failed (reasons, near misses within 2x the tolerance, the gate's confidence)."""
+    notes = []
+    for r in rows:
+        ps = r.get("paper_success")
+        if ps is None or r.get("paper_n") not in (None, r["n"]):
+            continue  # no paper figure, or one out of another number of states
+        if abs(r["success"] - ps) <= 0.01 * r["n"]:
+            continue
+        failures = {k: v for k, v in r["reasons"].items() if k != "ok"}
+        why = ", ".join(f"{v} {k}" for k, v in sorted(failures.items())) or "no failures"
+        line = f"- **{r['id']}**: {r['success']}/{r['n']} against the paper's {ps} ({why})."
+        err = result.errors.get(r["id"])
+        if err is not None and r["success"] < r["n"]:
+            failed = err[err >= tol]
+            near = int(np.sum(failed < 2 * tol))
+            line += (f" {near} of its {len(failed)} failures are near misses (final error "
+                     f"below {2 * tol:g}, twice the tolerance); median failed error "
+                     f"{np.median(failed):.3g}.")
+        conf = result.gate_confidence.get(r["id"])
+        if conf is not None and conf < 0.9:
+            line += (f" Its gate is soft (mean top probability {conf:.2f} on the validation "
+                     "states): trained through the blend, no single expert was fitted to be "
+                     "used alone, which the argmax prediction does.")
+        if ps > r["success"] and kinds[r["id"]].model == "moe" \
+                and r.get("paper_validation_error") \
+                and r["validation_error"] > 2 * r["paper_validation_error"]:
+            line += " Its validation error is also far above the paper's."
+        notes.append(line)
+    return notes
+
+
+def tolerance_table(result, tol: float) -> list[str]:
+    """Success counts of the same rollouts at other tolerances (not a tuning: a sensitivity)."""
+    head = "| model | " + " | ".join(f"< {m * tol:g}" for m in TOLERANCES) + " |"
+    lines = [head, "|---" * (len(TOLERANCES) + 1) + "|"]
+    for mid, err in result.errors.items():
+        lines.append(f"| {mid} | " + " | ".join(str(int(np.sum(err < m * tol)))
+                                                for m in TOLERANCES) + " |")
+    return lines
+
+
+def contingency(labels: np.ndarray, classes: np.ndarray, class_names: list[str]) -> str:
+    """Markdown contingency table of cluster labels against the expert classes."""
+    k = int(labels.max()) + 1
+    head = "| cluster | " + " | ".join(class_names) + " |"
+    lines = [head, "|---" * (len(class_names) + 1) + "|"]
+    for c in range(k):
+        counts = [int(np.sum((labels == c) & (classes == g))) for g in range(len(class_names))]
+        lines.append(f"| {c} | " + " | ".join(map(str, counts)) + " |")
+    return "\n".join(lines)

@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from eval.experiment import ExperimentConfig, huber, load_rollouts, save_rollouts
+from eval.config import ExperimentConfig
+from eval.evaluation import huber, load_rollouts, save_rollouts
 from eval.report import write_table
 from optimal_control.errors import TrajmoeError
 from optimal_control.generate import generate
@@ -91,7 +92,8 @@ def test_configs_load_and_flags_override():
         "snn", "moe-custom", "moe-random", "moe-kmeans-3", "moe-kmeans-4", "moe-kmeans-10",
         "moe-custom-argmax", "moe-custom-softmax-1.0", "moe-custom-softmax-0.1"]
     assert cfg.models[1].params["classifier_hidden"] == [50]
-    assert ExperimentConfig.load("vehicle", workers=1, train_n=500).train_n == 500
+    cfg = ExperimentConfig.load("vehicle", workers=1, train_n=500)
+    assert cfg.data.train_n == 500 and cfg.workers == 1 and cfg.data.validation_n == 10000
     with pytest.raises(TrajmoeError, match="no experiment config"):
         ExperimentConfig.load("nosuch")
 
@@ -123,6 +125,8 @@ settle_time = 1.0
 [rerun]
 successes_logged = 2
 failures_logged = 3
+[report]
+name = "table1"
 [[models]]
 id = "snn"
 model = "snn"
@@ -158,7 +162,7 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
                  "success.png"):
         assert (out / name).stat().st_size > 0, name
     md = (out / "table1.md").read_text()
-    assert "moe-kmeans-4: clusters against the final angle" in md
+    assert "moe-kmeans-4: clusters against the expert classes" in md
     # the .rrd holds one subtree per logged rollout, named by model, index and reason
     reader = rr.chunk.RrdReader(first.files["rrd"])
     entities = {c.entity_path for c in reader.store().stream()}
@@ -184,22 +188,19 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
     assert time.perf_counter() - t0 < first.seconds
 
 
-def test_expert_plus_cusp_labels_split_classes_and_keep_tiny_parts_whole():
-    from types import SimpleNamespace
+def test_custom_labels_come_from_the_system_labeling_of_the_row(small_data):
+    from eval.config import ModelSpec
+    from eval.experiment import custom_labels
 
-    from eval.experiment import ModelSpec, custom_labels
-
-    train = SimpleNamespace(labels=np.array([0, 0, 0, 1, 1, 1, 2, 2]),
-                            meta={"cusp": np.array([0, 1, 1, 0, 1, 0, 0, 0], bool)})
-    mask = np.ones(8, bool)
-    spec = ModelSpec("m", "moe", {"clustering": "custom", "labels": "expert+cusp"})
-    # class 0 splits (2 cusps), class 1's single cusp stays in it, class 2 has none
-    np.testing.assert_array_equal(custom_labels(spec, train, mask), [0, 1, 1, 2, 2, 2, 3, 3])
+    _, train, _ = small_data
+    mask = train.converged
     plain = ModelSpec("m", "moe", {"clustering": "custom"})
-    np.testing.assert_array_equal(custom_labels(plain, train, mask), train.labels)
-    assert custom_labels(ModelSpec("m", "moe", {"clustering": "kmeans"}), train, mask) is None
-    with pytest.raises(TrajmoeError, match="labels must be one of"):
-        custom_labels(ModelSpec("m", "moe", {"labels": "bogus"}), train, mask)
+    np.testing.assert_array_equal(custom_labels(plain, train.system, train, mask),
+                                  train.system.labels(train.Z[mask], "expert"))
+    assert custom_labels(ModelSpec("m", "moe", {"clustering": "kmeans"}), train.system, train,
+                         mask) is None
+    with pytest.raises(TrajmoeError, match="has no labeling 'bogus'"):
+        custom_labels(ModelSpec("m", "moe", {"labels": "bogus"}), train.system, train, mask)
 
 
 def test_redefined_expert_labels_relabel_on_load_and_retrain_the_custom_moe(small_data, tmp_path):
@@ -207,7 +208,8 @@ def test_redefined_expert_labels_relabel_on_load_and_retrain_the_custom_moe(smal
     the system, `dataset info` says how many changed, and a cached custom MoE is retrained."""
     import dataclasses
 
-    from eval.experiment import ModelSpec, fit_or_load
+    from eval.config import ModelSpec
+    from eval.experiment import fit_or_load
     from optimal_control.dataset import load_dataset
 
     root, train, _ = small_data

@@ -1,0 +1,218 @@
+"""Experiment configs: a TOML file parsed strictly into dataclasses.
+
+Layout (every table optional except ``system`` and ``[[models]]``)::
+
+    system = "pendulum"          # a registered system
+    seed = 0                     # datasets, models, .rrd sampling
+    workers = 2                  # processes / simulation threads
+    [data]      train_n, validation_n               (default: the system's sizes)
+    [tracking]  the fields of the system's TrackingSettings (control_rate, settle_time, ...)
+    [rerun]     successes_logged, failures_logged   (per model)
+    [report]    name (file stem of the table), title
+    [defaults.snn], [defaults.moe]   estimator parameters shared by the rows of that kind
+    [[models]]  id, model ("snn" | "moe"), paper = {...}, labels (custom MoE: a labeling of the
+                system), k (MoE: experts), and any parameter of the estimator (``get_params()``)
+
+An unknown key anywhere is a TrajmoeError naming the key, the file and the nearest valid key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import inspect
+import tomllib
+from dataclasses import dataclass, field
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+from optimal_control.errors import TrajmoeError
+
+KINDS = ("snn", "moe")
+#: Keys of a [[models]] row that are the experiment's, not the estimator's.
+ROW_KEYS = {"snn": ("id", "model", "paper"), "moe": ("id", "model", "paper", "labels", "k")}
+PAPER_KEYS = ("validation_error", "success", "n")
+
+
+@dataclass(frozen=True)
+class DataSettings:
+    train_n: int | None = None       # training samples [the system's default]
+    validation_n: int | None = None  # validation samples [the system's default]
+
+
+@dataclass(frozen=True)
+class RerunSettings:
+    successes_logged: int = 5    # successes logged per model (a seeded sample)
+    failures_logged: int = 100   # failures logged per model (a seeded sample when more)
+
+
+@dataclass(frozen=True)
+class ReportSettings:
+    name: str | None = None   # file stem of the table [the system's name]
+    title: str | None = None  # heading of the Markdown table ["<system>: rollout success"]
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    id: str
+    model: str  # "snn" | "moe"
+    params: dict[str, Any]
+    paper: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def clustering(self) -> str | None:
+        return self.params.get("clustering", "custom") if self.model == "moe" else None
+
+    @property
+    def labeling(self) -> str | None:
+        """The system labeling a custom MoE trains on (None for other rows)."""
+        return self.params.get("labels", "expert") if self.clustering == "custom" else None
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    system: str
+    models: tuple[ModelSpec, ...]
+    seed: int = 0
+    workers: int = 2
+    data: DataSettings = DataSettings()
+    tracking: dict[str, Any] = field(default_factory=dict)  # overrides of system.tracking
+    rerun: RerunSettings = RerunSettings()
+    report: ReportSettings = ReportSettings()
+    source: str = ""
+
+    @classmethod
+    def load(cls, name_or_path: str | Path, *, workers: int | None = None,
+             train_n: int | None = None, validation_n: int | None = None) -> ExperimentConfig:
+        """A config by name (``eval/configs/<name>.toml``) or path; the keyword arguments (when
+        not None) replace its values, as the CLI's flags do."""
+        path = config_path(name_or_path)
+        try:
+            raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        except tomllib.TOMLDecodeError as exc:
+            raise TrajmoeError(f"config {path} is not valid TOML: {exc}") from None
+        cfg = parse(raw, str(path))
+        data = dataclasses.replace(
+            cfg.data, **{k: v for k, v in (("train_n", train_n), ("validation_n", validation_n))
+                         if v is not None})
+        return dataclasses.replace(cfg, data=data,
+                                   workers=cfg.workers if workers is None else workers)
+
+    def tracking_settings(self, system):
+        """The system's TrackingSettings with this config's [tracking] values over them."""
+        return dataclasses.replace(system.tracking, **self.tracking)
+
+    def tracker(self, system):
+        """The Tracker of this experiment (the system's tracking settings, overridden)."""
+        return make_tracker(system, self.tracking_settings(system))
+
+
+def make_tracker(system, settings):
+    """``Tracker(system, ...)`` with every TrackingSettings field the Tracker takes."""
+    from tracking import Tracker
+
+    accepted = inspect.signature(Tracker).parameters
+    return Tracker(system, **{f.name: getattr(settings, f.name)
+                              for f in dataclasses.fields(settings) if f.name in accepted})
+
+
+def config_path(name_or_path: str | Path) -> Path:
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = Path(str(files("eval.configs") / f"{name_or_path}.toml"))
+    if not path.is_file():
+        raise TrajmoeError(f"no experiment config {str(name_or_path)!r} (looked for {path})")
+    return path
+
+
+# -- strict parsing -------------------------------------------------------------------------
+def check_keys(table: dict, valid, where: str, source: str) -> None:
+    """TrajmoeError for the first key of ``table`` not in ``valid``, with the nearest one."""
+    valid = list(valid)
+    for key in table:
+        if key not in valid:
+            near = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
+            hint = f"; did you mean {near[0]!r}?" if near else f" (valid: {', '.join(valid)})"
+            raise TrajmoeError(f"{source}: unknown key {key!r} in {where}{hint}")
+
+
+def estimator_params(kind: str) -> tuple[str, ...]:
+    """The parameters a config may set for an estimator kind (its ``get_params()`` keys, less
+    those the experiment sets: the seed and, for a MoE, the number of experts ``k``)."""
+    from moe import SNN, MoE
+
+    est = SNN() if kind == "snn" else MoE()
+    return tuple(k for k in est.get_params() if k not in ("random_state", "n_experts"))
+
+
+def _table(raw: dict, key: str, source: str) -> dict:
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise TrajmoeError(f"{source}: {key!r} must be a table ([{key}]), got {value!r}")
+    return value
+
+
+def _section(cls, raw: dict, key: str, source: str):
+    table = _table(raw, key, source)
+    check_keys(table, [f.name for f in dataclasses.fields(cls)], f"[{key}]", source)
+    return cls(**table)
+
+
+def _integer(raw: dict, key: str, default: int, source: str, minimum: int) -> int:
+    value = raw.get(key, default)
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise TrajmoeError(f"{source}: {key} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def parse(raw: dict, source: str) -> ExperimentConfig:
+    """An ExperimentConfig from a parsed TOML document (``source`` names it in errors)."""
+    from optimal_control.system import TrackingSettings
+
+    check_keys(raw, [*(f.name for f in dataclasses.fields(ExperimentConfig)
+                       if f.name != "source"), "defaults"], "the top level", source)
+    if not isinstance(raw.get("system"), str):
+        raise TrajmoeError(f"{source}: needs a top-level `system = \"<name>\"` (a registered "
+                           "system; `trajmoe systems` lists them)")
+    tracking = _table(raw, "tracking", source)
+    check_keys(tracking, [f.name for f in dataclasses.fields(TrackingSettings)], "[tracking]",
+               source)
+    defaults = _table(raw, "defaults", source)
+    check_keys(defaults, KINDS, "[defaults]", source)
+    for kind, table in defaults.items():
+        check_keys(_table(defaults, kind, source), estimator_params(kind), f"[defaults.{kind}]",
+                   source)
+    rows = raw.get("models")
+    if not isinstance(rows, list) or not rows:
+        raise TrajmoeError(f"{source}: needs at least one [[models]] entry")
+    models, seen = [], set()
+    for i, row in enumerate(rows):
+        where = f"[[models]] entry {i + 1}"
+        kind = row.get("model")
+        if kind not in KINDS:
+            raise TrajmoeError(f"{source}: {where} needs model = \"snn\" or \"moe\", got "
+                               f"{kind!r}")
+        mid = row.get("id")
+        if not isinstance(mid, str) or not mid:
+            raise TrajmoeError(f"{source}: {where} needs an id")
+        if mid in seen:
+            raise TrajmoeError(f"{source}: two [[models]] entries have id {mid!r}")
+        seen.add(mid)
+        where = f"[[models]] {mid!r}"
+        check_keys(row, [*ROW_KEYS[kind], *estimator_params(kind)], where, source)
+        paper = row.get("paper", {})
+        check_keys(paper, PAPER_KEYS, f"{where}.paper", source)
+        params = {**defaults.get(kind, {}),
+                  **{k: v for k, v in row.items() if k not in ("id", "model", "paper")}}
+        spec = ModelSpec(mid, kind, params, dict(paper))
+        if "labels" in params and spec.clustering != "custom":
+            raise TrajmoeError(f"{source}: {where}: labels applies to a custom MoE only "
+                               f"(this one clusters by {spec.clustering!r})")
+        models.append(spec)
+    return ExperimentConfig(
+        system=raw["system"], models=tuple(models),
+        seed=_integer(raw, "seed", 0, source, 0), workers=_integer(raw, "workers", 2, source, 1),
+        data=_section(DataSettings, raw, "data", source), tracking=dict(tracking),
+        rerun=_section(RerunSettings, raw, "rerun", source),
+        report=_section(ReportSettings, raw, "report", source), source=source)

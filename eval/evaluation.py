@@ -1,0 +1,160 @@
+"""The one evaluation path: a source of behaviour (a fitted estimator, the oracle's exact
+solutions, or a policy), tracked or run in MuJoCo from a set of states, gives an ``Evaluation``.
+
+``run_experiment``, ``trajmoe evaluate`` and the PPO comparison's MoE column all call
+``evaluate``, so they share the rollout cache (an .npz per source, keyed on the tracker's
+settings, the states and the source), the .rrd selection (``logged_rollouts``) and the metrics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Oracle:
+    """The exact OCP solutions ``Z`` (n, m) of the states evaluated, as a source."""
+
+    Z: np.ndarray
+
+
+def huber(pred: np.ndarray, target: np.ndarray, delta: float = 1.0) -> float:
+    """Huber loss in raw units, averaged over dimensions and samples (the authors' metric)."""
+    d = np.abs(np.asarray(pred) - np.asarray(target))
+    return float(np.mean(np.where(d < delta, 0.5 * d**2, delta * (d - 0.5 * delta))))
+
+
+def mse(pred: np.ndarray, target: np.ndarray) -> float:
+    return float(np.mean((np.asarray(pred) - np.asarray(target)) ** 2))
+
+
+@dataclass
+class Evaluation:
+    """The rollouts of one source from n states, with the regression metrics when the exact
+    solutions were given (``validation_error``: Huber, ``mse``; on the rows they cover)."""
+
+    rollouts: object                   # tracking.RolloutResults
+    predictions: np.ndarray | None     # (n, m) trajectory vectors tracked; None for a policy
+    validation_error: float | None = None
+    mse: float | None = None
+
+    @property
+    def n(self) -> int:
+        return len(self.rollouts)
+
+    @property
+    def n_success(self) -> int:
+        return self.rollouts.n_success
+
+
+def states_key(states: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(states, dtype=float).tobytes()).hexdigest()
+
+
+def evaluate(source, states: np.ndarray, tracker, *, exact: np.ndarray | None = None,
+             exact_mask: np.ndarray | None = None, cache: Path | None = None,
+             key: dict | None = None, workers: int = 2, progress: Callable | None = None,
+             task=None) -> Evaluation:
+    """Rollouts of ``source`` from ``states`` (n, nx) in ``tracker``'s MuJoCo model.
+
+    ``source``: an ``Oracle`` (its Z tracked by TVLQR), a fitted estimator (``predict(states)``
+    tracked by TVLQR) or a policy (``policy(obs, u_lower, u_upper) -> controls``, run on
+    ``task``, the system's RL task, through the same batched loop). ``exact`` (n, m) with
+    ``exact_mask`` (the converged rows): the metrics of the predictions against it. ``cache``:
+    an .npz reused when computed with the same tracker settings, states and ``key`` (which must
+    identify the source). ``progress(k)``: k rollouts done so far.
+    """
+    if isinstance(source, Oracle):
+        Z = np.asarray(source.Z, dtype=float)
+    elif hasattr(source, "predict"):
+        Z = np.asarray(source.predict(states), dtype=float)
+    else:
+        Z = None
+
+    def run():
+        if Z is None:
+            return tracker.rollout_policy(source, states, task, workers=workers,
+                                          progress=progress)
+        return tracker.rollout_batch(states, Z, workers=workers, progress=progress)
+
+    if cache is None:
+        res = run()
+    else:
+        full_key = {"tracker": tracker.settings(), "states": states_key(states), **(key or {})}
+        res = load_rollouts(cache, full_key)
+        if res is None:
+            res = run()
+            save_rollouts(cache, res, full_key)
+    out = Evaluation(res, Z)
+    if exact is not None and Z is not None:
+        m = slice(None) if exact_mask is None else exact_mask
+        out.validation_error = huber(Z[m], exact[m])
+        out.mse = mse(Z[m], exact[m])
+    return out
+
+
+# -- the rollout cache -----------------------------------------------------------------------
+_RESULT_ARRAYS = ("final_state", "error", "success", "reason", "steps", "horizon", "x0", "Z",
+                  "tf", "returns")
+
+
+def save_rollouts(path: Path, res, key: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    arrays = {k: np.asarray(getattr(res, k)) for k in _RESULT_ARRAYS
+              if getattr(res, k, None) is not None}
+    np.savez(tmp, **arrays,
+             meta=np.asarray(json.dumps({"key": key, "system_name": res.system_name,
+                                         "control_period": res.control_period,
+                                         "settings": res.settings})))
+    os.replace(tmp, path)
+
+
+def load_rollouts(path: Path, key: dict):
+    """Cached RolloutResults at ``path`` if computed with ``key``, else None."""
+    from tracking import RolloutResults
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            meta = json.loads(str(f["meta"]))
+            if meta["key"] != json.loads(json.dumps(key)):
+                return None
+            arrays = {k: f[k] for k in _RESULT_ARRAYS if k in f.files}
+    except (OSError, ValueError, KeyError):
+        return None  # unreadable cache: recompute
+    return RolloutResults(system_name=meta["system_name"], control_period=meta["control_period"],
+                          settings=meta["settings"], **arrays)
+
+
+# -- what goes into an .rrd --------------------------------------------------------------------
+def logged_rollouts(results: dict, *, failures: int, successes: int, seed: int):
+    """(RolloutResults, labels) of every failure (a seeded sample of ``failures`` when more)
+    and a seeded sample of ``successes`` per source, labelled ``<source>/<index>_<reason>``;
+    None when nothing is selected."""
+    from tracking import RolloutResults
+
+    rng = np.random.default_rng(seed)
+    parts, labels = [], []
+    for name, res in results.items():
+        fail = np.flatnonzero(~res.success)
+        if len(fail) > failures:
+            fail = rng.choice(fail, size=failures, replace=False)
+        ok = np.flatnonzero(res.success)
+        ok = rng.choice(ok, size=min(successes, len(ok)), replace=False) if len(ok) else ok
+        idx = np.sort(np.concatenate([fail, ok]))
+        parts.append(res.select(idx))
+        labels += [f"{name}/{i:04d}_{res.reason[i]}" for i in idx]
+    if not labels:
+        return None
+    return RolloutResults.concatenate(parts), labels
