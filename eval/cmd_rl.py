@@ -11,13 +11,11 @@ import json
 from eval import args as args_
 from optimal_control.errors import TrajmoeError
 
-REGIONS = ("small", "medium", "medhard", "full")
-
 
 def register(sub) -> None:
     p = sub.add_parser(
         "ppo",
-        help="the PPO baseline on the vehicle (paper §IV): train, evaluate",
+        help="the PPO baseline (paper §IV): train, evaluate",
         description="PPO (stable-baselines3, the 'rl' extra) on a System's gymnasium environment "
         "(tracking.gym_env), initial states uniform in a region.",
     )
@@ -26,19 +24,18 @@ def register(sub) -> None:
     t = ps.add_parser(
         "train",
         help="train PPO on one region (resumable)",
-        description="Train PPO on a region of initial states: small [5,5,0,0]-[10,10,0,0], "
-        "medium [0,5,0,0]-[10,10,0,0], medhard [-10,5,0,0]-[10,10,0,0], full "
-        "[-10,-10,-pi,-3.1]-[10,10,pi,3.1]. Checkpoints every --checkpoint-every steps; rerun "
+        description="Train PPO on a region of initial states (the system's RL task names "
+        "them; full = the sampling box). Checkpoints every --checkpoint-every steps; rerun "
         "the same command after an interruption to continue from the newest checkpoint to the "
         "budget.",
     )
-    t.add_argument("--region", required=True, choices=REGIONS)
+    t.add_argument("--region", required=True, help="a region of the system's RL task, or full")
     t.add_argument("--steps", type=int, default=None,
-                   help="budget in environment steps (default: small 300k, medium and medhard "
-                   "1M, full 3.6M)")
+                   help="budget in environment steps [the RL config's budget of the region]")
     t.add_argument("--out", default=None, metavar="DIR",
                    help="run directory (default runs/rl/<system>-<region>-s<seed>)")
-    t.add_argument("--system", default="vehicle", help="registered system [vehicle]")
+    t.add_argument("--system", default=None,
+                   help="registered system [the RL config's, eval/configs/rl.toml]")
     t.add_argument("--seed", type=args_.seed, default=0, help="training seed [0]")
     t.add_argument("--n-envs", type=int, default=None, help="parallel environments [8]")
     t.add_argument("--vec", default="dummy", choices=("dummy", "subproc"),
@@ -52,12 +49,12 @@ def register(sub) -> None:
         "evaluate",
         help="success of a trained policy by the System's criterion",
         description="Deterministic rollouts of a trained run from its region's evaluation "
-        "states (full region: the system's 10,000 validation states, the MoE's; else 200 seeded "
-        "states); success is the System's criterion on the final state.",
+        "states (full region: the system's validation states, the MoE's; else seeded uniform "
+        "states; sizes from the RL config); success is the System's criterion on the final state.",
     )
     e.add_argument("--model", required=True, metavar="DIR", help="a `ppo train` run directory")
     e.add_argument("--n", type=int, default=None,
-                   help="evaluation states (default 10000 on full, else 200)")
+                   help="evaluation states [the RL config's eval_n of the region]")
     e.add_argument("--seed", type=args_.seed, default=0,
                    help="seed of the evaluation states [0]")
     e.add_argument("--threads", type=args_.positive_int, default=1,
@@ -73,9 +70,14 @@ def cmd_train(args) -> int:
         v = getattr(args, name)
         if v is not None and v < 1:
             raise TrajmoeError(f"--{name.replace('_', '-')} must be a positive integer, got {v}")
-    out = args_.writable_dir(args.out or f"runs/rl/{args.system}-{args.region}-s{args.seed}",
+    from eval.rl.settings import default_config
+    from tracking.gym_env import region_bounds
+
+    system = args.system or default_config().system
+    region_bounds(system, args.region)  # an unknown system or region: one line, before --out
+    out = args_.writable_dir(args.out or f"runs/rl/{system}-{args.region}-s{args.seed}",
                              "--out")
-    r = train(args.region, out=out, system=args.system, steps=args.steps, seed=args.seed,
+    r = train(args.region, out=out, system=system, steps=args.steps, seed=args.seed,
               n_envs=args.n_envs, vec=args.vec, checkpoint_every=args.checkpoint_every,
               threads=args.threads, progress=not args.quiet)
     how = f"resumed at {r.resumed_from}, " if r.resumed_from is not None else ""

@@ -180,7 +180,7 @@ def parse(raw: dict, source: str) -> ExperimentConfig:
                source)
     defaults = _table(raw, "defaults", source)
     check_keys(defaults, KINDS, "[defaults]", source)
-    for kind, table in defaults.items():
+    for kind in defaults:
         check_keys(_table(defaults, kind, source), estimator_params(kind), f"[defaults.{kind}]",
                    source)
     rows = raw.get("models")

@@ -90,6 +90,8 @@ class RolloutResults:
     ref_controls: np.ndarray | None = None
     tracking_error: np.ndarray | None = None
     settings: dict = field(default_factory=dict)
+    returns: np.ndarray | None = None   # a policy's episode return (n,)
+    reached: np.ndarray | None = None   # a policy's episode ended in the goal radius (n,)
 
     def __len__(self) -> int:
         return len(self.success)
@@ -270,12 +272,63 @@ class Tracker:
     # rollouts x control periods per chunk (~300 bytes each for a 4-state system)
     MAX_CHUNK_STEPS = 400_000
 
+    def rollout_policy(self, policy, X0, task, workers: int = 1,
+                       progress=None) -> RolloutResults:
+        """Episodes of ``policy(obs (n, d), u_lower, u_upper) -> controls (n, nu)`` from each
+        x0 in X0 (n, nx), on ``task`` (``tracking.gym_env.TaskSpec``: observation, reward,
+        clipping, control period, step limit), through the same loop as the tracking.
+
+        Step for step what ``tracking.gym_env.SystemEnv`` computes from the same model: at
+        each period the task's clipped control is held for ``task.n_sub`` physics steps; an
+        episode ends in the goal radius (``reached``), at a non-finite state or after
+        ``task.max_steps`` periods. Success is ``system.succeeded`` on the final state;
+        ``returns`` sums the task's rewards. ``progress(k)`` is called once at the end.
+        """
+        s = self.system
+        X0 = np.atleast_2d(np.asarray(X0, dtype=float))
+        n = len(X0)
+        if round(task.control_dt / self.timestep) != task.n_sub:
+            raise ValueError(f"task control_dt {task.control_dt} does not match the model")
+        returns = np.zeros(n)
+        reached = np.zeros(n, dtype=bool)
+        bad = np.zeros(n, dtype=bool)
+        u_prev = np.zeros((n, s.nu))
+
+        def control(j, ids, x, warned):
+            go = np.ones(len(ids), dtype=bool)
+            if j > 0:  # the reward of the step that led to x
+                nan = ~np.isfinite(x).all(axis=1)
+                r, hit = task.reward(np.where(nan[:, None], 0.0, x), u_prev[ids])
+                returns[ids] += np.where(nan, -1e3 * task.control_dt, r)
+                reached[ids] = hit & ~nan
+                bad[ids] = nan
+                go = ~(hit | nan)
+            u = task.clip(policy(task.observe(x[go]), self.u_lower, self.u_upper))
+            u_prev[ids[go]] = u
+            return u, go
+
+        loop = closed_loop(self.model, s, X0, np.zeros((n, s.nu)), control,
+                           max_periods=task.max_steps, nstep=task.n_sub, workers=workers)
+        final = loop.final
+        finite = np.isfinite(final).all(axis=1)
+        err, ok = s.succeeded(np.where(finite[:, None], final, 0.0)) if n else (
+            np.zeros(0), np.zeros(0, bool))
+        ok = ok & finite
+        reason = np.where(ok, "ok", np.where(finite, "missed", "nan")).astype(str)
+        reason[loop.engine_error] = "diverged"
+        if progress is not None:
+            progress(n)
+        return RolloutResults(
+            system_name=s.name, final_state=final, error=np.where(finite, err, np.inf),
+            success=ok, reason=reason, steps=loop.steps,
+            horizon=np.full(n, task.max_steps, dtype=np.int64), x0=X0, Z=np.zeros((n, 0)),
+            control_period=task.control_dt, tf=np.full(n, np.nan),
+            settings={"policy": True, "control_dt": task.control_dt,
+                      "max_steps": task.max_steps}, returns=returns, reached=reached)
+
     # ------------------------------------------------------------------------------------------
     def _run_chunk(self, X0, Z, workers, record) -> RolloutResults:
-        import mujoco
-        import mujoco.batch
-
-        s, mp = self.system, self.system.mujoco
+        s = self.system
         n, nx, nu = X0.shape[0], s.nx, s.nu
         dt = self.control_period
         reason = np.full(n, "", dtype=object)
@@ -314,7 +367,6 @@ class Tracker:
 
         x0 = align_angles(s, np.where(live[:, None], X0, 0.0), xr[:, 0])
         final = np.full((n, nx), np.nan)
-        last = np.full((n, nx), np.nan)
         steps = np.zeros(n, dtype=np.int64)
         if record:
             states = np.full((n, J + 1, nx), np.nan)
@@ -322,60 +374,36 @@ class Tracker:
             terr = np.full((n, J + 1), np.nan)
 
         ids_all = np.flatnonzero(live)
-        if len(ids_all):
-            batch = mujoco.batch.Batch(self.model, len(ids_all), nthread=workers)
-            qpos_b, qvel_b, ctrl_b = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
-            qp0, qv0 = mp.to_mujoco(x0[ids_all], ur[ids_all, 0])
-            qpos_b[:] = qp0
-            qvel_b[:] = qv0
-            ctrl_b[:] = 0.0
-            running = np.ones(len(ids_all), dtype=bool)     # per batch row
-            warn0 = batch.warning[:, :, 1].sum(axis=1).copy()
-            with np.errstate(invalid="ignore", over="ignore"):
-                for j in range(J + 1):
-                    rows = np.flatnonzero(running)
-                    if len(rows) == 0:
-                        break
-                    ids = ids_all[rows]
-                    x = np.asarray(mp.from_mujoco(qpos_b[rows], qvel_b[rows]), dtype=float)
-                    e = x - xr[ids, j]
-                    bad_warn = batch.warning[rows, :, 1].sum(axis=1) > warn0[rows]
-                    bad_nan = ~np.isfinite(x).all(axis=1)
-                    bad_div = ~bad_nan & (np.abs(e).max(axis=1) > self.divergence_limit)
-                    if record:
-                        states[ids, j] = x
-                        terr[ids, j] = np.linalg.norm(e, axis=1)
-                    fail = bad_warn | bad_nan | bad_div
-                    if fail.any():
-                        reason[ids[fail & bad_nan & ~bad_warn]] = "nan"
-                        reason[ids[fail & ~(bad_nan & ~bad_warn)]] = "diverged"
-                        # after a warning MuJoCo has reset the state: report the last one read
-                        final[ids[fail]] = np.where(bad_warn[fail, None], last[ids[fail]],
-                                                    x[fail])
-                        steps[ids[fail]] = j
-                        running[rows[fail]] = False
-                    done = ~fail & (j >= n_steps[ids])
-                    if done.any():
-                        final[ids[done]] = x[done]
-                        steps[ids[done]] = j
-                        running[rows[done]] = False
-                    go = ~fail & ~done
-                    if not go.any():
-                        break
-                    rows, ids, x, e = rows[go], ids[go], x[go], e[go]
-                    last[ids] = x
-                    u = ur[ids, j] - np.einsum("nij,nj->ni", K[ids, j], e)
-                    u = np.clip(u, self.u_lower, self.u_upper)
-                    if record:
-                        controls[ids, j] = u
-                    ctrl_b[rows] = mp.ctrl(x, u)
-                    try:
-                        batch.step(rows, nstep=self.physics_per_control)
-                    except mujoco.batch.SimulationError as exc:  # an engine error: those fail
-                        bad = np.isin(rows, exc.ids)
-                        reason[ids[bad]] = "diverged"
-                        steps[ids[bad]] = j
-                        running[rows[bad]] = False
+        last = np.full((n, nx), np.nan)
+
+        def control(j, rows, x, warned):
+            """TVLQR at period j: stop failed and finished rollouts, feedback for the rest."""
+            ids = ids_all[rows]
+            e = x - xr[ids, j]
+            bad_nan = ~np.isfinite(x).all(axis=1)
+            bad_div = ~bad_nan & (np.abs(e).max(axis=1) > self.divergence_limit)
+            if record:
+                states[ids, j] = x
+                terr[ids, j] = np.linalg.norm(e, axis=1)
+            fail = warned | bad_nan | bad_div
+            reason[ids[fail & bad_nan & ~warned]] = "nan"
+            reason[ids[fail & ~(bad_nan & ~warned)]] = "diverged"
+            # after a warning MuJoCo has reset the state: report the last one read
+            last[ids] = np.where(warned[:, None], last[ids], x)
+            go = ~fail & (j < n_steps[ids])
+            if not go.any():
+                return np.zeros((0, nu)), go
+            u = ur[ids[go], j] - np.einsum("nij,nj->ni", K[ids[go], j], e[go])
+            u = np.clip(u, self.u_lower, self.u_upper)
+            if record:
+                controls[ids[go], j] = u
+            return u, go
+
+        loop = closed_loop(self.model, s, x0[ids_all], ur[ids_all, 0], control,
+                           max_periods=J, nstep=self.physics_per_control, workers=workers)
+        final[ids_all], steps[ids_all] = last[ids_all], loop.steps
+        final[ids_all[loop.engine_error]] = np.nan
+        reason[ids_all[loop.engine_error]] = "diverged"
 
         err, ok = s.succeeded(np.where(np.isfinite(final), final, 0.0)) if n else (
             np.zeros(0), np.zeros(0, bool))
@@ -399,6 +427,75 @@ class Tracker:
             rc = np.where(past[:, 1:, None] | ~live[:, None, None], np.nan, ur[:, :J])
             res.ref_states, res.ref_controls, res.tracking_error = rs, rc, terr
         return res
+
+
+@dataclass
+class LoopOutcome:
+    """Per simulation of ``closed_loop``: ``final`` (n, nx) the OCP state read at the period
+    it stopped (NaN after an engine error), ``steps`` (n,) control periods stepped,
+    ``engine_error`` (n,) bool."""
+
+    final: np.ndarray
+    steps: np.ndarray
+    engine_error: np.ndarray
+
+
+def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, *,
+                max_periods: int, nstep: int, workers: int = 1) -> LoopOutcome:
+    """n closed-loop simulations of ``model`` in one ``mujoco.batch.Batch``, one control period
+    (``nstep`` physics steps, zero-order hold of ``ctrl = system.mujoco.ctrl(x, u)``) at a time.
+
+    The ONE batched loop of trajmoe: TVLQR tracking and policies both run through it. Starts
+    at the OCP states x0 (n, nx) (with u0 (n, nu) for the state map). At period j = 0 ..
+    max_periods the live simulations' OCP states x are read, and ``control(j, ids, x, warned)``
+    (``ids`` the simulations' indices, ``warned`` those with a new MuJoCo warning) returns
+    ``(u, go)``: the mask of ``ids`` that step on and their controls u (go.sum(), nu); the
+    others stop at period j. Every simulation stops after period ``max_periods``.
+    """
+    import mujoco
+    import mujoco.batch
+
+    mp = system.mujoco
+    n = len(x0)
+    final = np.full((n, system.nx), np.nan)
+    steps = np.zeros(n, dtype=np.int64)
+    engine = np.zeros(n, dtype=bool)
+    if n == 0:
+        return LoopOutcome(final, steps, engine)
+    batch = mujoco.batch.Batch(model, n, nthread=workers)
+    qpos_b, qvel_b, ctrl_b = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
+    qp0, qv0 = mp.to_mujoco(x0, u0)
+    qpos_b[:] = qp0
+    qvel_b[:] = qv0
+    ctrl_b[:] = 0.0
+    running = np.ones(n, dtype=bool)
+    warn0 = batch.warning[:, :, 1].sum(axis=1).copy()
+    with np.errstate(invalid="ignore", over="ignore"):
+        for j in range(max_periods + 1):
+            ids = np.flatnonzero(running)
+            if len(ids) == 0:
+                break
+            x = np.asarray(mp.from_mujoco(qpos_b[ids], qvel_b[ids]), dtype=float)
+            warned = batch.warning[ids, :, 1].sum(axis=1) > warn0[ids]
+            u, go = control(j, ids, x, warned)
+            if j == max_periods:
+                go = np.zeros(len(ids), dtype=bool)
+            stop = ~go
+            final[ids[stop]] = x[stop]
+            steps[ids[stop]] = j
+            running[ids[stop]] = False
+            if not go.any():
+                break
+            ids = ids[go]
+            ctrl_b[ids] = mp.ctrl(x[go], u)
+            try:
+                batch.step(ids, nstep=nstep)
+            except mujoco.batch.SimulationError as exc:  # an engine error: those stop
+                bad = np.isin(ids, exc.ids)
+                engine[ids[bad]] = True
+                steps[ids[bad]] = j
+                running[ids[bad]] = False
+    return LoopOutcome(final, steps, engine)
 
 
 def _fast_model(model):
