@@ -53,18 +53,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_evaluate)
 
+    from eval.reproduce import experiment_names
+
     p = sub.add_parser(
         "reproduce",
         help="run one of the paper's experiments end to end",
-        description="pendulum: the shipped config eval/configs/pendulum.toml (Table I: nine "
-        "models, 1000 validation rollouts each -> table1.md/json, figures, .rrd); vehicle: "
-        "eval/configs/vehicle.toml (-> vehicle.md/json); both are `trajmoe run` of that config. "
-        "rl: the PPO baseline of eval/configs/rl.toml. Stages are cached in --out.",
+        description="Runs a shipped config of eval/configs (as `trajmoe run` does): Table I on "
+        "the pendulum (-> table1.md/json, figures, .rrd), the vehicle result (-> "
+        "vehicle.md/json); rl is the PPO baseline of eval/configs/rl.toml. Stages are cached "
+        "in --out: a second run (or one after a kill) reuses what is done.",
     )
-    p.add_argument("experiment", choices=("pendulum", "vehicle", "rl"))
+    p.add_argument("experiment", choices=experiment_names())
     p.add_argument("--out", type=Path, help="output directory [runs/<experiment>]")
-    p.add_argument("--n", type=int, help="vehicle only: training samples (default the full "
-                   "120,009; validation n // 12)")
+    p.add_argument("--n", type=int, help="training samples (validation n // 12) of a system "
+                   "that samples a box [the config's]")
     p.add_argument("--workers", type=args_.positive_int,
                    help="processes/threads [the config's, 2]")
     p.add_argument("--moe", type=Path, metavar="DIR",
@@ -84,40 +86,42 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_run(args) -> int:
-    from eval.config import config_path
-    from eval.reproduce import run_config
+    from eval.config import ExperimentConfig
+    from eval.experiment import check_labelings, run_experiment
+    from optimal_control.registry import get_system
 
-    config_path(args.config)  # a missing config is an error before --out is made
+    # the whole config is checked (keys, system, labelings) before --out is made
+    cfg = ExperimentConfig.load(args.config, workers=args.workers)
+    check_labelings(cfg, get_system(cfg.system))
     out = args_.writable_dir(args.out or Path("runs") / args.config.stem, "--out")
-    run_config(args.config, out, workers=args.workers, quiet=args.quiet)
+    run_experiment(cfg, out, quiet=args.quiet)
     return 0
 
 
 def cmd_reproduce(args) -> int:
     from eval import reproduce
+    from eval.rl.settings import DEFAULT_CONFIG as RL
 
     if args.n is not None and args.n < 1:
         raise TrajmoeError(f"--n must be >= 1, got {args.n}")
     out = args.out or Path("runs") / args.experiment
-    if args.experiment == "rl" and args.n is not None:
+    if args.experiment == RL and args.n is not None:
         raise TrajmoeError("--n does not apply to `reproduce rl` (its budgets are per region; "
                            "see `trajmoe ppo train --help`)")
-    if args.experiment != "rl" and args.moe is not None:
+    if args.experiment != RL and args.moe is not None:
         raise TrajmoeError("--moe applies to `reproduce rl` only")
     if args.moe is not None and not (args.moe / "model.json").is_file():
         raise TrajmoeError(f"--moe {args.moe}: no saved model there (no model.json)")
-    if args.experiment == "pendulum" and args.n is not None:
-        raise TrajmoeError("--n applies to the vehicle only (Table I uses the 61 x 21 grid)")
-    args_.writable_dir(out, "--out")
-    if args.experiment == "pendulum":
-        reproduce.reproduce_pendulum(out, workers=args.workers, quiet=args.quiet)
-    elif args.experiment == "vehicle":
-        reproduce.reproduce_vehicle(out, n=args.n, workers=args.workers, quiet=args.quiet)
-    else:
+    if args.experiment == RL:
         from eval.rl import reproduce_rl_config
 
-        reproduce_rl_config("rl", out, moe_dir=args.moe, workers=args.workers,
-                            quiet=args.quiet)
+        args_.writable_dir(out, "--out")
+        reproduce_rl_config(RL, out, moe_dir=args.moe, workers=args.workers, quiet=args.quiet)
+        return 0
+    if args.n is not None:  # refused before --out is made
+        reproduce.check_n(args.experiment)
+    args_.writable_dir(out, "--out")
+    reproduce.reproduce(args.experiment, out, n=args.n, workers=args.workers, quiet=args.quiet)
     return 0
 
 

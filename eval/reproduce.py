@@ -1,12 +1,14 @@
-"""The paper's experiments, as the shipped configs run by ``run_experiment``: Table I on the
-pendulum (``eval/configs/pendulum.toml``) and the vehicle result (``vehicle.toml``)."""
+"""The paper's experiments are the shipped configs (``eval/configs/*.toml``: Table I on the
+pendulum, the vehicle result) run by ``run_experiment``, as any config is (``trajmoe run``)."""
 
 from __future__ import annotations
 
+from importlib.resources import files
 from pathlib import Path
 
 from eval.config import ExperimentConfig
 from eval.experiment import ExperimentResult, run_experiment
+from optimal_control.errors import TrajmoeError
 
 
 def run_config(config: str | Path, out: Path, *, workers: int | None = None,
@@ -19,16 +21,28 @@ def run_config(config: str | Path, out: Path, *, workers: int | None = None,
     return run_experiment(cfg, out, quiet=quiet)
 
 
-def reproduce_pendulum(out: Path, *, workers: int | None = None, quiet: bool = False,
-                       config: str = "pendulum") -> ExperimentResult:
-    """Paper Table I: nine models, 1000 validation rollouts each -> table1.md / table1.json."""
-    return run_config(config, out, workers=workers, quiet=quiet)
+def experiment_names() -> list[str]:
+    """The shipped experiment configs (eval/configs/*.toml), by name."""
+    return sorted(p.name.removesuffix(".toml") for p in files("eval.configs").iterdir()
+                  if p.name.endswith(".toml"))
 
 
-def reproduce_vehicle(out: Path, *, n: int | None = None, workers: int | None = None,
-                      quiet: bool = False, config: str = "vehicle") -> ExperimentResult:
-    """The vehicle: MoE custom (6 clusters), k-means and SNN -> vehicle.md / .json.
+def check_n(name: str) -> None:
+    """A TrajmoeError when the experiment's system trains on its grid (no size to choose)."""
+    from optimal_control.registry import get_system
 
-    ``n`` shrinks the training set (and the validation set to n // 12, at least 100)."""
+    cfg = ExperimentConfig.load(name)
+    if get_system(cfg.system).sampling.grid_steps is not None:
+        raise TrajmoeError(f"--n does not apply to `reproduce {name}`: {cfg.system} trains on "
+                           "its grid")
+
+
+def reproduce(name: str, out: Path, *, n: int | None = None, workers: int | None = None,
+              quiet: bool = False) -> ExperimentResult:
+    """The shipped experiment ``name`` (eval/configs/<name>.toml) run into ``out``. ``n``
+    shrinks the training set (and the validation set to n // 12, at least 100); a system that
+    trains on its grid takes no ``n``."""
+    if n is not None:
+        check_n(name)
     sizes = {} if n is None else {"train_n": n, "validation_n": max(100, n // 12)}
-    return run_config(config, out, workers=workers, quiet=quiet, **sizes)
+    return run_config(name, out, workers=workers, quiet=quiet, **sizes)

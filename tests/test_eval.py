@@ -33,6 +33,11 @@ def test_train_then_evaluate_through_the_cli(small_data, cli, tmp_path):
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     assert summary["experts"] == 3 and summary["samples"] == int(train.converged.sum())
+    # the sizes come from the system's shipped config (its first MoE row) and are printed
+    first_moe = next(m for m in ExperimentConfig.load("pendulum").models if m.model == "moe")
+    for key in ("classifier_hidden", "regressor_hidden"):
+        assert summary[key] == first_moe.params[key]
+    assert "moe sizes: classifier_hidden" in res.stderr and "pendulum.toml" in res.stderr
     rrd = tmp_path / "eval.rrd"
     res = cli("evaluate", "--model", model, "--data", root / "val", "--json", "--rrd", rrd)
     assert res.returncode == 0, res.stderr
@@ -61,7 +66,12 @@ def test_bad_inputs_are_one_line_exit_2(small_data, cli, tmp_path):
         (("dataset", "info", afile), "is a file"),
         (("train", "--data", tmp_path / "nothing", "--out", tmp_path / "m"), "nothing"),
         (("evaluate", "--model", tmp_path / "nomodel", "--data", root / "val"), "nomodel"),
-        (("reproduce", "pendulum", "--n", "5"), "vehicle only"),
+        (("reproduce", "pendulum", "--n", "5"), "trains on its grid"),
+        (("train", "--data", root / "train", "--out", tmp_path / "m", "--model", "moe",
+          "--hidden", "300"), "--hidden sets a size of --model snn"),
+        (("train", "--data", root / "train", "--out", tmp_path / "m", "--model", "snn",
+          "--classifier-hidden", "5"), "--classifier-hidden sets a size of --model moe"),
+        (("view", afile), "is not a Rerun recording"),
         (("generate", "vehicle", "--out", tmp_path / "g", "--per-class", "-1"), "--per-class"),
         (("reproduce", "rl", "--moe", tmp_path / "nomoe"), "no saved model"),
         (("view", tmp_path / "missing.rrd"), "missing.rrd"),
@@ -149,12 +159,12 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
 
     import rerun as rr
 
-    from eval.reproduce import reproduce_pendulum
+    from eval.reproduce import run_config
 
     cfg = tmp_path / "smoke.toml"
     cfg.write_text(SMOKE)
     out = tmp_path / "run"
-    first = reproduce_pendulum(out, config=str(cfg), quiet=True)
+    first = run_config(cfg, out, quiet=True)
     rows = json.loads((out / "table1.json").read_text())
     assert [r["id"] for r in rows] == ["snn", "moe-kmeans-4"]
     assert all(r["n"] == 12 and r["oracle_success"] == 12 for r in rows)
@@ -183,7 +193,7 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
         np.testing.assert_array_equal(load_model(tmp_path / "serial" / mid).predict(P),
                                       load_model(out / "models" / mid).predict(P))
     t0 = time.perf_counter()
-    again = reproduce_pendulum(out, config=str(cfg), quiet=True)
+    again = run_config(cfg, out, quiet=True)
     assert again.rows == first.rows
     assert time.perf_counter() - t0 < first.seconds
 
@@ -227,3 +237,81 @@ def test_redefined_expert_labels_relabel_on_load_and_retrain_the_custom_moe(smal
     assert (again.labels[conv] == 0).all() and again.info()["relabelled"] == again.relabelled
     model, seconds = fit_or_load(spec, merged, again, tmp_path / "m", 0)
     assert seconds > 0 and (model.labels_ == 0).all()  # retrained on the new labels
+
+
+GOOD = """
+system = "pendulum"
+[data]
+validation_n = 10
+[tracking]
+control_rate = 50.0
+[rerun]
+failures_logged = 3
+[[models]]
+id = "snn"
+model = "snn"
+hidden = [10]
+paper = { success = 1 }
+[[models]]
+id = "moe"
+model = "moe"
+clustering = "custom"
+labels = "expert"
+[defaults.moe]
+classifier_hidden = [5]
+"""
+
+
+@pytest.mark.parametrize("old, new, key, near", [
+    ("[tracking]", "[trackng]", "trackng", "tracking"),
+    ("[data]\nvalidation_n", "[data]\nvalidaton_n", "validaton_n", "validation_n"),
+    ("control_rate = 50.0", "control_rat = 50.0", "control_rat", "control_rate"),
+    ("failures_logged", "failure_logged", "failure_logged", "failures_logged"),
+    ("hidden = [10]", "hiden = [10]", "hiden", "hidden"),
+    ("paper = { success = 1 }", "paper = { sucess = 1 }", "sucess", "success"),
+    ("classifier_hidden = [5]", "clasifier_hidden = [5]", "clasifier_hidden",
+     "classifier_hidden"),
+    ("[defaults.moe]", "[defaults.mo]", "mo", "moe"),
+    ('system = "pendulum"', 'system = "pendulum"\nsed = 1', "sed", "seed"),
+])
+def test_an_unknown_config_key_names_itself_the_file_and_the_nearest_key(tmp_path, old, new,
+                                                                          key, near):
+    path = tmp_path / "exp.toml"
+    path.write_text(GOOD)
+    cfg = ExperimentConfig.load(path)  # the unchanged config parses
+    assert cfg.tracking == {"control_rate": 50.0} and cfg.rerun.failures_logged == 3
+    assert cfg.models[1].params == {"classifier_hidden": [5], "clustering": "custom",
+                                    "labels": "expert"}
+    assert GOOD.count(old) == 1
+    path.write_text(GOOD.replace(old, new))
+    with pytest.raises(TrajmoeError) as err:
+        ExperimentConfig.load(path)
+    msg = str(err.value)
+    assert f"unknown key {key!r}" in msg and str(path) in msg and f"did you mean {near!r}" in msg
+    assert "\n" not in msg
+
+
+def test_a_model_key_of_the_other_estimator_is_refused():
+    from eval.config import estimator_params, parse
+
+    assert "hidden" in estimator_params("snn") and "hidden" not in estimator_params("moe")
+    raw = {"system": "pendulum", "models": [{"id": "m", "model": "moe", "hidden": [3]}]}
+    with pytest.raises(TrajmoeError, match="unknown key 'hidden' in \\[\\[models\\]\\] 'm'"):
+        parse(raw, "x.toml")
+
+
+def test_run_refuses_bad_configs_in_one_line_and_writes_nothing(cli, tmp_path):
+    out = tmp_path / "out"
+    for old, new, needle in [
+        ("[tracking]", "[trackng]", "unknown key 'trackng' in the top level"),
+        ("hidden = [10]", "hiden = [10]", "unknown key 'hiden'"),
+        ('system = "pendulum"', 'system = "acrobot"', "unknown system 'acrobot'"),
+        ('labels = "expert"', 'labels = "nope"', "has no labeling 'nope' (known: expert"),
+    ]:
+        path = tmp_path / "exp.toml"
+        path.write_text(GOOD.replace(old, new))
+        res = cli("run", path, "--out", out)
+        assert res.returncode == 2, (new, res.stderr)
+        assert needle in res.stderr and "Traceback" not in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert not out.exists()
