@@ -315,3 +315,40 @@ def test_run_refuses_bad_configs_in_one_line_and_writes_nothing(cli, tmp_path):
         assert needle in res.stderr and "Traceback" not in res.stderr, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1, res.stderr
         assert not out.exists()
+
+
+def test_one_evaluation_path_for_the_oracle_a_model_and_a_policy(small_data, tmp_path):
+    """``evaluate`` tracks the oracle's and a model's trajectories and runs a policy through
+    the same loop; its cache is reused only under the same key."""
+    from eval.evaluation import Oracle, evaluate
+    from moe import SNN
+    from tracking import Tracker
+    from tracking.gym_env import TaskSpec
+
+    _, train, val = small_data
+    tracker = Tracker(val.system)
+    conv = val.converged
+    cache = tmp_path / "oracle.npz"
+    oracle = evaluate(Oracle(val.Z[conv]), val.P[conv], tracker, cache=cache,
+                      key={"model": "oracle"}, workers=1)
+    assert oracle.n == int(conv.sum()) and oracle.n_success == oracle.n
+    mtime = cache.stat().st_mtime_ns
+    again = evaluate(Oracle(val.Z[conv]), val.P[conv], tracker, cache=cache,
+                     key={"model": "oracle"}, workers=1)
+    np.testing.assert_array_equal(again.rollouts.final_state, oracle.rollouts.final_state)
+    assert cache.stat().st_mtime_ns == mtime  # read, not recomputed
+    evaluate(Oracle(val.Z[conv]), val.P[conv], tracker, cache=cache, key={"model": "other"},
+             workers=1)
+    assert cache.stat().st_mtime_ns != mtime  # another key: recomputed
+    P, Z = train.training_arrays()
+    model = SNN(hidden=(8,), max_epochs=2, random_state=0).fit(P, Z)
+    ev = evaluate(model, val.P, tracker, exact=val.Z, exact_mask=conv, workers=1)
+    assert ev.validation_error == pytest.approx(huber(model.predict(val.P)[conv], val.Z[conv]))
+    np.testing.assert_array_equal(ev.predictions, model.predict(val.P))
+    task = TaskSpec.make(val.system)
+    policy = evaluate(lambda obs, lo, hi: np.zeros((len(obs), 1)), val.P[:5], tracker,
+                      task=task, workers=1)
+    assert policy.predictions is None and policy.n == 5
+    r = policy.rollouts
+    assert (r.steps[~r.reached] == task.max_steps).all() and (r.steps[r.reached] < 100).all()
+    assert np.isfinite(policy.rollouts.returns).all()

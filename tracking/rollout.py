@@ -15,8 +15,10 @@ wrapped there; the feedback error itself uses raw angles, consistent with the co
 reference).
 
 Rollouts run in a ``mujoco.batch.Batch`` (a thread pool stepping every live simulation one
-control period per call), in chunks to bound memory. Results depend only on (x0, Z) and the
-Tracker's settings: not on the chunking, the thread count or the other rollouts of the batch.
+control period per call), in chunks to bound memory, through ``closed_loop``: the one batched
+loop, which also runs policies (``Tracker.rollout_policy``, the deep-RL baseline). Results
+depend only on (x0, Z) and the Tracker's settings: not on the chunking, the thread count or the
+other rollouts of the batch.
 
 Reasons: ``ok`` (success), ``missed`` (finished, final state outside the tolerance),
 ``diverged`` (a MuJoCo warning, or the tracking error beyond ``divergence_limit``), ``nan``
