@@ -87,12 +87,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_run(args) -> int:
     from eval.config import ExperimentConfig
-    from eval.experiment import check_labelings, run_experiment
+    from eval.experiment import check_config, run_experiment
     from optimal_control.registry import get_system
 
     # the whole config is checked (keys, system, labelings) before --out is made
     cfg = ExperimentConfig.load(args.config, workers=args.workers)
-    check_labelings(cfg, get_system(cfg.system))
+    check_config(cfg, get_system(cfg.system))
     out = args_.writable_dir(args.out or Path("runs") / args.config.stem, "--out")
     run_experiment(cfg, out, quiet=args.quiet)
     return 0

@@ -9,6 +9,7 @@ Layout (every table optional except ``system`` and ``[[models]]``)::
     [tracking]  the fields of the system's TrackingSettings (control_rate, settle_time, ...)
     [rerun]     successes_logged, failures_logged   (per model)
     [report]    name (file stem of the table), title
+    [rl]        regions, steps, n_envs: a PPO row per region (the deep-RL baseline)
     [defaults.snn], [defaults.moe]   estimator parameters shared by the rows of that kind
     [[models]]  id, model ("snn" | "moe"), paper = {...}, labels (custom MoE: a labeling of the
                 system), k (MoE: experts), and any parameter of the estimator (``get_params()``)
@@ -54,6 +55,17 @@ class ReportSettings:
 
 
 @dataclass(frozen=True)
+class RLSettings:
+    """[rl]: PPO (the deep-RL baseline, the ``rl`` extra) trained per region of the system's RL
+    task and evaluated on the experiment's validation states (region ``full``) or seeded
+    states of the region; one table row ``ppo-<region>`` each."""
+
+    regions: tuple[str, ...] = ("full",)
+    steps: int = 100_000       # training budget per region, in environment steps
+    n_envs: int = 8            # parallel environments
+
+
+@dataclass(frozen=True)
 class ModelSpec:
     id: str
     model: str  # "snn" | "moe"
@@ -80,6 +92,7 @@ class ExperimentConfig:
     tracking: dict[str, Any] = field(default_factory=dict)  # overrides of system.tracking
     rerun: RerunSettings = RerunSettings()
     report: ReportSettings = ReportSettings()
+    rl: RLSettings | None = None
     source: str = ""
 
     @classmethod
@@ -215,4 +228,16 @@ def parse(raw: dict, source: str) -> ExperimentConfig:
         seed=_integer(raw, "seed", 0, source, 0), workers=_integer(raw, "workers", 2, source, 1),
         data=_section(DataSettings, raw, "data", source), tracking=dict(tracking),
         rerun=_section(RerunSettings, raw, "rerun", source),
-        report=_section(ReportSettings, raw, "report", source), source=source)
+        report=_section(ReportSettings, raw, "report", source),
+        rl=_rl_section(raw, source), source=source)
+
+
+def _rl_section(raw: dict, source: str) -> RLSettings | None:
+    if "rl" not in raw:
+        return None
+    rl = _section(RLSettings, raw, "rl", source)
+    for key in ("steps", "n_envs"):
+        value = getattr(rl, key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise TrajmoeError(f"{source}: [rl] {key} must be a positive integer, got {value!r}")
+    return RLSettings(tuple(rl.regions), rl.steps, rl.n_envs)

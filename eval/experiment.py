@@ -28,8 +28,16 @@ __all__ = ["ExperimentConfig", "ModelSpec", "huber", "mse", "run_experiment", "f
 
 
 # -- stages ----------------------------------------------------------------------------------
-def check_labelings(cfg: ExperimentConfig, system: System) -> None:
-    """Every custom MoE's ``labels`` is a labeling of the system (before any work)."""
+def check_config(cfg: ExperimentConfig, system: System) -> None:
+    """What the config asks of the system exists (before any work): every custom MoE's
+    ``labels`` is a labeling of the system, every [rl] region a region of its RL task."""
+    if cfg.rl is not None:
+        from eval.rl.training import _require_rl
+        from tracking.gym_env import region_bounds
+
+        _require_rl()
+        for region in cfg.rl.regions:
+            region_bounds(system, region)
     for spec in cfg.models:
         if spec.labeling is not None and spec.labeling not in system.labeling_names:
             raise TrajmoeError(
@@ -173,6 +181,32 @@ def _stage(msg: str, quiet: bool) -> None:
         print(f"[trajmoe] {msg}", file=sys.stderr, flush=True)
 
 
+def _ppo_row(cfg: ExperimentConfig, system: System, region: str, val, tracker, out: Path,
+             quiet: bool) -> tuple[Evaluation, dict]:
+    """PPO trained (or resumed) on ``region`` and run from the validation states (region
+    ``full``) or the region's seeded states, through ``evaluate``: its table row."""
+    from eval.rl import Policy, train
+    from tracking.gym_env import TaskSpec, region_states
+
+    run = out / "rl" / region
+    tr = train(region, out=run, system=cfg.system, steps=cfg.rl.steps, seed=cfg.seed,
+               n_envs=cfg.rl.n_envs, progress=not quiet)
+    policy = Policy(run)
+    states = val.P if region == "full" else region_states(system, region, len(val), cfg.seed)
+    identity = {k: policy.config.get(k) for k in ("system", "region", "seed", "hyperparams")}
+    ev = evaluate(policy, states, tracker, task=TaskSpec.make(system), workers=cfg.workers,
+                  cache=out / "rollouts" / f"ppo-{region}.npz",
+                  key={"ppo": identity, "timesteps": policy.timesteps,
+                       "states": "validation" if region == "full" else region})
+    return ev, {
+        "id": f"ppo-{region}", "validation_error": None, "mse": None,
+        "success": ev.n_success, "n": ev.n, "paper_validation_error": None,
+        "paper_success": None, "paper_n": None, "reasons": ev.rollouts.counts(),
+        "fit_seconds": float(tr.config.get("wall_time", tr.wall_time)),
+        "timesteps": tr.timesteps, "classifier_accuracy": None,
+    }
+
+
 def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> ExperimentResult:
     """Datasets -> the config's models -> validation rollouts (and the oracle's) -> the table
     (``<report name>.md/.json``), figures and an .rrd of every failure plus a sample of
@@ -185,7 +219,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
 
     t_start = time.perf_counter()
     system = get_system(cfg.system)
-    check_labelings(cfg, system)
+    check_config(cfg, system)
     tracker = cfg.tracker(system)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -236,6 +270,14 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
             "classifier_accuracy": getattr(model, "classifier_accuracy_", None),
         })
 
+    if cfg.rl is not None:
+        for region in cfg.rl.regions:
+            _stage(f"ppo {region}", quiet)
+            ev, row = _ppo_row(cfg, system, region, val, tracker, out, quiet)
+            results[row["id"]] = ev.rollouts
+            rows.append({**row, "oracle_success": oracle.n_success if region == "full"
+                         else None})
+
     _stage("figures and Rerun log", quiet)
     from eval import figures
 
@@ -245,7 +287,8 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
     files["final_errors"] = str(figures.final_state_errors(
         {"oracle": oracle.rollouts.error, **{k: r.error for k, r in results.items()}},
         system.success_tolerance, out / "final_state_error.png"))
-    logged = logged_rollouts(results, failures=cfg.rerun.failures_logged,
+    tracked = {k: r for k, r in results.items() if r.Z.shape[1]}  # a policy has no reference
+    logged = logged_rollouts(tracked, failures=cfg.rerun.failures_logged,
                              successes=cfg.rerun.successes_logged, seed=cfg.seed)
     if logged is not None:
         files["rrd"] = log_rollouts(out / f"{system.name}_rollouts.rrd", system, logged[0],

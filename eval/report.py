@@ -22,6 +22,10 @@ def _fmt(v, digits=4):
     return str(v)
 
 
+def _of(k, n) -> str:
+    return "—" if k is None else f"{k}/{n}"
+
+
 def _paper_success(r: dict) -> str:
     ps, pn = r.get("paper_success"), r.get("paper_n")
     if ps is None:
@@ -41,7 +45,7 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
     for r in rows:
         lines.append(
             f"| {r['id']} | {_fmt(r['validation_error'])} | {_fmt(r.get('mse'))} | "
-            f"{r['success']}/{r['n']} | {r['oracle_success']}/{r['n']} | "
+            f"{r['success']}/{r['n']} | {_of(r.get('oracle_success'), r['n'])} | "
             f"{_fmt(r.get('paper_validation_error'), 3)} | {_paper_success(r)} |"
         )
     if notes:
@@ -61,7 +65,7 @@ def format_table(rows: list[dict]) -> str:
     for r in rows:
         out.append(
             f"{r['id']:<24}{_fmt(r['validation_error']):>11}{r['success']:>6}/{r['n']:<4}"
-            f"{r['oracle_success']:>8}{_fmt(r.get('paper_validation_error'), 3):>11}"
+            f"{_fmt(r.get('oracle_success')):>8}{_fmt(r.get('paper_validation_error'), 3):>11}"
             f"{_paper_success(r):>11}"
         )
     return "\n".join(out)
@@ -80,7 +84,8 @@ def experiment_notes(cfg, system, train, models: dict, result) -> list[str]:
         f"validation samples. Success: the tracked final state within {tol:g} of a goal (the "
         f"system's success error over ({', '.join(system.state_names)})).",
     ]
-    custom = next((r for r in rows if kinds[r["id"]].clustering == "custom"), None)
+    custom = next((r for r in rows if r["id"] in kinds
+                   and kinds[r["id"]].clustering == "custom"), None)
     if custom and custom.get("classifier_accuracy") is not None:
         notes.append(f"MoE {custom['id']} classifier held-out accuracy: "
                      f"{custom['classifier_accuracy']:.4f}.")

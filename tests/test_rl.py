@@ -217,3 +217,43 @@ def test_reproduce_rl_fills_the_moe_column_from_a_saved_model(tmp_path):
     again = moe_region_success(tmp_path / "moe", tmp_path / "rl", regions=("small",),
                                eval_n={"small": 4}, workers=1, quiet=True)
     assert again == {"small": (row["moe_success"], 4)} and cache.stat().st_mtime_ns == mtime
+
+
+RL_EXPERIMENT = """
+system = "pendulum"
+workers = 1
+[data]
+train_n = 60
+validation_n = 8
+[rl]
+steps = 1024
+n_envs = 2
+[[models]]
+id = "snn"
+model = "snn"
+hidden = [10]
+max_epochs = 5
+"""
+
+
+def test_an_experiment_config_with_an_rl_table_adds_a_ppo_row(tmp_path, cli):
+    from eval.config import ExperimentConfig
+    from eval.experiment import run_experiment
+
+    path = tmp_path / "exp.toml"
+    path.write_text(RL_EXPERIMENT)
+    cfg = ExperimentConfig.load(path)
+    first = run_experiment(cfg, tmp_path / "run", quiet=True)
+    ppo = first.rows[-1]
+    assert ppo["id"] == "ppo-full" and ppo["n"] == 8 and ppo["timesteps"] >= 1024
+    assert ppo["validation_error"] is None and ppo["oracle_success"] == first.rows[0]["n"]
+    assert sum(ppo["reasons"].values()) == 8 and "ppo-full" in first.errors
+    md = (tmp_path / "run" / "pendulum.md").read_text()
+    assert "| ppo-full | — | — |" in md
+    again = run_experiment(cfg, tmp_path / "run", quiet=True)  # trained and evaluated: reused
+    assert again.rows[-1]["success"] == ppo["success"]
+    assert again.rows[-1]["fit_seconds"] == ppo["fit_seconds"]
+    path.write_text(RL_EXPERIMENT.replace("n_envs = 2", "n_envs = 2\nregions = [\"nope\"]"))
+    res = cli("run", path, "--out", tmp_path / "bad")
+    assert res.returncode == 2 and "unknown region 'nope'" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
