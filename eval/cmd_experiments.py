@@ -58,10 +58,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "reproduce",
         help="run one of the paper's experiments end to end",
-        description="Runs a shipped config of eval/configs (as `trajmoe run` does): Table I on "
-        "the pendulum (-> table1.md/json, figures, .rrd), the vehicle result (-> "
-        "vehicle.md/json); rl is the PPO baseline of eval/configs/rl.toml. Stages are cached "
-        "in --out: a second run (or one after a kill) reuses what is done.",
+        description="Runs the shipped experiment config eval/configs/<experiment>.toml, as "
+        "`trajmoe run` does (the paper's Table I -> table1.md/json, figures, .rrd; the second "
+        "system's result -> its table); rl is the PPO baseline of eval/configs/rl.toml. Stages "
+        "are cached in --out: a second run (or one after a kill) reuses what is done.",
     )
     p.add_argument("experiment", choices=experiment_names())
     p.add_argument("--out", type=Path, help="output directory [runs/<experiment>]")
