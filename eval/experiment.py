@@ -9,8 +9,6 @@ rollout results are stored per model.
 from __future__ import annotations
 
 import hashlib
-import json
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -157,12 +155,6 @@ def _spec_key(spec: ModelSpec, seed: int, labels: np.ndarray | None) -> dict:
     if labels is not None:
         key["labels_sha256"] = hashlib.sha256(np.ascontiguousarray(labels).tobytes()).hexdigest()
     return key
-
-
-def json_dump_atomic(obj, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 # -- the experiment ------------------------------------------------------------------------
