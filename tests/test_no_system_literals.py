@@ -61,16 +61,10 @@ def literals(package: str, system_names, state_names) -> list[str]:
     return found
 
 
-@pytest.mark.parametrize("package", ["optimal_control", "tracking", "moe"])
+@pytest.mark.parametrize("package", ["optimal_control", "tracking", "moe", "eval"])
 def test_framework_names_no_system_or_state(package):
     systems, states = _names()
     assert literals(package, systems, states) == []
-
-
-@pytest.mark.xfail(strict=False, reason="until eval side lands")
-def test_eval_names_no_system_or_state():
-    systems, states = _names()
-    assert literals("eval", systems, states) == []
 
 
 def test_the_check_finds_a_literal(tmp_path, monkeypatch):
