@@ -1,1 +1,2 @@
 """Experiments, reports, figures and the ``trajmoe`` command line."""
+

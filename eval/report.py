@@ -6,6 +6,10 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+
+TOLERANCES = (0.5, 1.0, 2.0, 5.0)  # multiples of the system's success tolerance
+
 COLUMNS = ("id", "validation_error", "mse", "success", "n", "oracle_success",
            "paper_validation_error", "paper_success")
 
@@ -18,6 +22,10 @@ def _fmt(v, digits=4):
     return str(v)
 
 
+def _of(k, n) -> str:
+    return "—" if k is None else f"{k}/{n}"
+
+
 def _paper_success(r: dict) -> str:
     ps, pn = r.get("paper_success"), r.get("paper_n")
     if ps is None:
@@ -26,20 +34,34 @@ def _paper_success(r: dict) -> str:
 
 
 def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
-                notes: list[str] = ()) -> tuple[Path, Path]:
-    """Write ``<name>.json`` (the rows) and ``<name>.md`` (a table, then notes) atomically."""
+                notes: list[str] = (), tolerance: float | None = None) -> tuple[Path, Path]:
+    """Write ``<name>.json`` (the rows) and ``<name>.md`` (a table, then notes) atomically.
+
+    Optional columns appear when a row has them: the success at a stricter tolerance
+    (``success_strict``) and the authors' code's success rate."""
     out_dir.mkdir(parents=True, exist_ok=True)
     js, md = out_dir / f"{name}.json", out_dir / f"{name}.md"
-    lines = [f"# {title}", "",
-             "| model | validation error (Huber) | MSE | success | oracle | paper error "
-             "| paper success |",
-             "|---|---|---|---|---|---|---|"]
+    strict = next((r["strict_tolerance"] for r in rows if r.get("strict_tolerance")), None)
+    authors = any(r.get("authors_code_success_rate") is not None for r in rows)
+    succ = "success" if tolerance is None else f"success (< {tolerance:g})"
+    head = ["model", "validation error (Huber)", "MSE", succ]
+    if strict is not None:
+        head.append(f"success (< {strict:g})")
+    head += ["oracle", "paper error", "paper success"]
+    if authors:
+        head.append("authors' code")
+    lines = [f"# {title}", "", "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for r in rows:
-        lines.append(
-            f"| {r['id']} | {_fmt(r['validation_error'])} | {_fmt(r.get('mse'))} | "
-            f"{r['success']}/{r['n']} | {r['oracle_success']}/{r['n']} | "
-            f"{_fmt(r.get('paper_validation_error'), 3)} | {_paper_success(r)} |"
-        )
+        cells = [r["id"], _fmt(r["validation_error"]), _fmt(r.get("mse")),
+                 f"{r['success']}/{r['n']}"]
+        if strict is not None:
+            cells.append(_of(r.get("success_strict"), r["n"]))
+        cells += [_of(r.get("oracle_success"), r["n"]), _fmt(r.get("paper_validation_error"), 3),
+                  _paper_success(r)]
+        if authors:
+            rate = r.get("authors_code_success_rate")
+            cells.append("—" if rate is None else f"{rate:.3f}")
+        lines.append("| " + " | ".join(cells) + " |")
     if notes:
         lines += ["", *notes]
     for path, text in ((js, json.dumps(rows, indent=2) + "\n"), (md, "\n".join(lines) + "\n")):
@@ -51,13 +73,131 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
 
 def format_table(rows: list[dict]) -> str:
     """A plain-text table for the terminal."""
-    head = (f"{'model':<24}{'val. error':>11}{'success':>10}{'oracle':>9}{'paper err':>11}"
-            f"{'paper succ':>11}")
+    strict = next((r["strict_tolerance"] for r in rows if r.get("strict_tolerance")), None)
+    extra = f"{f'< {strict:g}':>10}" if strict is not None else ""
+    head = (f"{'model':<24}{'val. error':>11}{'success':>10}{extra}{'oracle':>9}"
+            f"{'paper err':>11}{'paper succ':>11}")
     out = [head, "-" * len(head)]
     for r in rows:
+        cell = f"{r.get('success_strict', '—'):>10}" if strict is not None else ""
         out.append(
-            f"{r['id']:<24}{_fmt(r['validation_error']):>11}{r['success']:>6}/{r['n']:<4}"
-            f"{r['oracle_success']:>8}{_fmt(r.get('paper_validation_error'), 3):>11}"
+            f"{r['id']:<24}{_fmt(r['validation_error']):>11}{r['success']:>6}/{r['n']:<4}{cell}"
+            f"{_fmt(r.get('oracle_success')):>8}{_fmt(r.get('paper_validation_error'), 3):>11}"
             f"{_paper_success(r):>11}"
         )
     return "\n".join(out)
+
+
+# -- the notes under an experiment's table ----------------------------------------------------
+def experiment_notes(cfg, system, train, models: dict, result) -> list[str]:
+    """What the table's numbers mean, where they differ from the paper and why, their
+    sensitivity to the success tolerance, and each clustering against the expert classes."""
+    rows, tol = result.rows, system.success_tolerance
+    kinds = {spec.id: spec for spec in cfg.models}
+    notes = [
+        f"Validation: {rows[0]['n']} seeded initial states; oracle = tracking the exact OCP "
+        f"solutions ({rows[0]['oracle_success']} succeed). Validation error: Huber (δ = 1) in "
+        f"raw units averaged over the {system.trajectory_dim} dimensions, on the converged "
+        f"validation samples. Success: the tracked final state within {tol:g} of a goal (the "
+        f"system's success error over ({', '.join(system.state_names)})).",
+    ]
+    custom = next((r for r in rows if r["id"] in kinds
+                   and kinds[r["id"]].clustering == "custom"), None)
+    if custom and custom.get("classifier_accuracy") is not None:
+        notes.append(f"MoE {custom['id']} classifier held-out accuracy: "
+                     f"{custom['classifier_accuracy']:.4f}.")
+    diffs = difference_notes(rows, result, tol, kinds)
+    if diffs:
+        notes += ["", "## Where we differ from the paper", "", *diffs]
+    if cfg.report.notes:
+        notes += ["", "## Where we differ from the authors on purpose", "",
+                  *(f"- {line}" for line in cfg.report.notes)]
+    notes += ["", "## Sensitivity to the success tolerance", "",
+              f"Successes of the same rollouts judged at other tolerances (ours is {tol:g}):",
+              "", *tolerance_table(result, tol)]
+    for mid, spec in kinds.items():
+        report = getattr(models.get(mid), "clustering_report_", None)
+        if spec.clustering != "auto" or report is None:
+            continue
+        notes += ["", f"## {mid}: the groups found from the data"]
+        for labeling in system.labeling_names:  # against each of the system's own labelings
+            reference = system.labels(train.Z[train.converged], labeling)
+            notes += ["", f"Against the system's labeling {labeling!r}:", "",
+                      report.summary(models[mid].labels_, reference, reference_name=labeling)]
+    clustered = [mid for mid, spec in kinds.items()
+                 if spec.model == "moe" and spec.clustering not in ("custom", "random", "auto")]
+    if clustered:
+        expert = train.labels[train.converged]
+        names = [g.name for g in system.ocp.goals] if expert.max() < len(system.ocp.goals) \
+            else [f"class {c}" for c in range(int(expert.max()) + 1)]
+        notes += ["", "## Clusters against the expert classes"]
+        for mid in clustered:
+            notes += ["", f"### {mid}: clusters against the expert classes", "",
+                      contingency(models[mid].labels_, expert, names)]
+    return notes
+
+
+def difference_notes(rows: list[dict], result, tol: float, kinds: dict) -> list[str]:
+    """One line per row whose success differs from the paper's by more than 1% of n: how its
+    rollouts failed (reasons, near misses within 2x the tolerance, the gate's confidence, for a
+    custom MoE whether its gate picked the state's own class)."""
+    notes = []
+    for r in rows:
+        ps = r.get("paper_success")
+        if ps is None or r.get("paper_n") not in (None, r["n"]):
+            continue  # no paper figure, or one out of another number of states
+        if abs(r["success"] - ps) <= 0.01 * r["n"]:
+            continue
+        failures = {k: v for k, v in r["reasons"].items() if k != "ok"}
+        why = ", ".join(f"{v} {k}" for k, v in sorted(failures.items())) or "no failures"
+        line = f"- **{r['id']}**: {r['success']}/{r['n']} against the paper's {ps} ({why})."
+        err = result.errors.get(r["id"])
+        if err is not None and r["success"] < r["n"]:
+            failed = err[err >= tol]
+            near = int(np.sum(failed < 2 * tol))
+            line += (f" {near} of its {len(failed)} failures are near misses (final error "
+                     f"below {2 * tol:g}, twice the tolerance); median failed error "
+                     f"{np.median(failed):.3g}.")
+        own = result.own_class.get(r["id"])
+        if own is not None and err is not None and r["success"] < r["n"]:
+            failed, abs_error = err >= tol, result.abs_error[r["id"]]
+            right = failed & own
+            line += (f" In {int(right.sum())} of its {int(failed.sum())} failures the gate "
+                     "picked the expert of the state's own class")
+            if right.any() and (own & ~failed).any():
+                line += (f": that expert's prediction is off there (mean |error| "
+                         f"{abs_error[right].mean():.3f} against "
+                         f"{abs_error[own & ~failed].mean():.3f} where it succeeds)")
+            line += "."
+        conf = result.gate_confidence.get(r["id"])
+        if conf is not None and conf < 0.9:
+            line += (f" Its gate is soft (mean top probability {conf:.2f} on the validation "
+                     "states): trained through the blend, no single expert was fitted to be "
+                     "used alone, which the argmax prediction does.")
+        if ps > r["success"] and kinds[r["id"]].model == "moe" \
+                and r.get("paper_validation_error") \
+                and r["validation_error"] > 2 * r["paper_validation_error"]:
+            line += " Its validation error is also far above the paper's."
+        notes.append(line)
+    return notes
+
+
+def tolerance_table(result, tol: float) -> list[str]:
+    """Success counts of the same rollouts at other tolerances (not a tuning: a sensitivity)."""
+    head = "| model | " + " | ".join(f"< {m * tol:g}" for m in TOLERANCES) + " |"
+    lines = [head, "|---" * (len(TOLERANCES) + 1) + "|"]
+    for mid, err in result.errors.items():
+        lines.append(f"| {mid} | " + " | ".join(str(int(np.sum(err < m * tol)))
+                                                for m in TOLERANCES) + " |")
+    return lines
+
+
+def contingency(labels: np.ndarray, classes: np.ndarray, class_names: list[str]) -> str:
+    """Markdown contingency table of cluster labels against the expert classes."""
+    k = int(labels.max()) + 1
+    head = "| cluster | " + " | ".join(class_names) + " |"
+    lines = [head, "|---" * (len(class_names) + 1) + "|"]
+    for c in range(k):
+        counts = [int(np.sum((labels == c) & (classes == g))) for g in range(len(class_names))]
+        lines.append(f"| {c} | " + " | ".join(map(str, counts)) + " |")
+    return "\n".join(lines)

@@ -6,7 +6,8 @@ A dataset directory holds
   (the parameters, i.e. the initial state), ``z`` (the trajectory vector, paper layout; NaN when
   no solve converged), ``cost``, ``tf``, ``goal``, ``label`` (the system's expert label; -1 when
   failed; on load recomputed from ``z`` with the system's current ``expert_labels``, so a dataset
-  made before a system redefined its classes trains on the new ones), ``direction``, ``cusp``,
+  made before a system redefined its classes trains on the new ones; other labelings are computed
+  from ``z`` by ``System.labels``; datasets of older versions also hold ``direction``, ``cusp``),
   ``status``, ``converged``, where the best solution came from
   (``start``: the cold start index or -1; ``source_phase``: 0 cold, then the phase (manifest
   ``phases``) whose warm solve found it; ``source_neighbour``: the sample whose solution it was
@@ -131,7 +132,7 @@ def write_arrays(path: str, cols: dict[str, np.ndarray]) -> str:
 class Dataset:
     """A loaded dataset. ``P`` (n, d) parameters, ``Z`` (n, m) trajectory vectors (NaN rows where
     nothing converged), ``converged`` (n,) mask, ``meta`` a dict of per-sample arrays (``index``,
-    ``cost``, ``tf``, ``goal``, ``label``, ``direction``, ``cusp``, ``status``, ``start``,
+    ``cost``, ``tf``, ``goal``, ``label``, ``status``, ``start``,
     ``source_phase``, ``source_neighbour``, ``n_warm``, ``warm_failed``, ``start_status``
     (n, n_starts), ``start_iterations``, ``start_cost``, ``start_time``, ``warm_time``), the
     ``system``, the ``manifest`` dict and ``manifest_hash`` (identifies the content).
@@ -182,6 +183,30 @@ def content_hash(manifest: dict) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
+PARTS = {"ocp": "OCP settings", "dynamics": "planning model", "mjcf": "MJCF model"}
+
+
+def changed_parts(recorded: dict, system) -> list[str]:
+    """What of ``system`` differs from the one ``recorded`` (a manifest or run.json) was made
+    with: names from ``PARTS``. Records written before the parts were stored know only the OCP
+    settings (their ``settings_hash``); only those are compared."""
+    now = system.settings_parts()
+    parts = recorded.get("settings_parts")
+    if not isinstance(parts, dict):
+        return [] if recorded.get("settings_hash") == now["ocp"] else [PARTS["ocp"]]
+    return [PARTS.get(k, k) for k in sorted(parts) if parts[k] != now.get(k)]
+
+
+def check_same_system(what: str, recorded: dict, system) -> None:
+    """One-line DatasetError naming what changed when ``system`` is not the recorded one."""
+    changed = changed_parts(recorded, system)
+    if changed:
+        noun = "settings" if PARTS["ocp"] in changed else "dynamics"
+        raise DatasetError(f"{what} was generated with other {noun} of system {system.name!r} "
+                           f"({', '.join(changed)} changed); regenerate it or use --out "
+                           "elsewhere")
+
+
 def read_manifest(directory: str) -> dict:
     path = os.path.join(directory, MANIFEST)
     if os.path.isfile(directory):
@@ -222,7 +247,7 @@ def load_dataset(directory: str, *, verify: bool = True, system=None) -> Dataset
     """Load a dataset directory; checksums (and the system's OCP settings hash) verified.
 
     ``system``: a System to use instead of resolving ``manifest['system_spec']`` through the
-    registry; its ``settings_hash()`` must equal the manifest's.
+    registry. The system must be the one the dataset was made with (``check_same_system``).
     """
     directory = os.fspath(directory)
     manifest = read_manifest(directory)
@@ -234,11 +259,7 @@ def load_dataset(directory: str, *, verify: bool = True, system=None) -> Dataset
         except TrajmoeError as exc:
             raise DatasetError(f"dataset {directory!r} needs system "
                                f"{manifest['system']!r}: {exc}") from None
-    if system.settings_hash() != manifest["settings_hash"]:
-        raise DatasetError(
-            f"dataset {directory!r} was generated with OCP settings {manifest['settings_hash']} "
-            f"but system {system.name!r} now has {system.settings_hash()}; regenerate it"
-        )
+    check_same_system(f"dataset {directory!r}", manifest, system)
     parts: dict[str, list] = {}
     expected_first = 0
     for entry in manifest["shards"]:
@@ -286,7 +307,7 @@ def load_dataset(directory: str, *, verify: bool = True, system=None) -> Dataset
                            f"{system.trajectory_dim})")
     labels = np.full(len(P), -1, dtype=np.int64)
     if converged.any():
-        labels[converged] = system.labels(Z[converged])
+        labels[converged] = system.classes(Z[converged])
     relabelled = int((labels != cols["label"]).sum())
     cols["label"] = labels
     return Dataset(directory, P, Z, converged, cols, system, manifest, content_hash(manifest),
@@ -335,6 +356,7 @@ def summarize(ds: Dataset) -> dict:
         "cold_samples": m.get("counts", {}).get("cold_samples"),
         "cold_solves": m.get("counts", {}).get("cold_solves"),
         "warm_solves": m.get("counts", {}).get("warm_solves"),
+        "nan_warnings": m.get("counts", {}).get("nan_warnings"),
         "per_class": m.get("generator", {}).get("per_class"),
         "samples_with_one_best_start": int(_n_single_best(
             ds.meta["start_cost"][conv & tried], ds.meta["cost"][conv & tried])),

@@ -69,7 +69,8 @@ class Transcription:
         system: the System.
         jit: compile the NLP functions with CasADi's JIT (gcc). Falls back to the interpreted
             (SX virtual machine) functions when compiling fails; ``self.jit`` tells which.
-        options: extra IPOPT/nlpsol options for both solvers.
+        options: extra IPOPT/nlpsol options for both solvers (over the system's
+            ``ocp.ipopt_options``).
     """
 
     def __init__(self, system: System, *, jit: bool = False, library: str | None = None,
@@ -119,7 +120,7 @@ class Transcription:
             self.goal_lbg.append(lb)
             self.goal_ubg.append(ub)
 
-        extra = dict(options or {})
+        extra = {**system.ocp.ipopt_options, **(options or {})}
         self.jit = False
         self.library = None
         self.nlp = nlp
@@ -147,7 +148,7 @@ class Transcription:
     def guess(self, x0, goal: int, guess: str) -> np.ndarray:
         """The system's cold initial guess as a trajectory vector."""
         s = self.system
-        X, U, tf = s.ocp.initial_guess(np.asarray(x0, float), s.ocp.goals[goal], guess, self.N)
+        X, U, tf = s.ocp.cold_start(np.asarray(x0, float), s.ocp.goals[goal], guess, self.N)
         w0 = s.pack(X, U, tf)
         return np.clip(w0, self.lbx, self.ubx)
 
@@ -191,12 +192,14 @@ def cache_dir() -> str:
         os.path.expanduser("~"), ".cache", "trajmoe", "codegen")
 
 
-def compile_library(system: System, directory: str | None = None, flags=("-O1",)) -> str | None:
+def compile_library(system: System, directory: str | None = None, flags=("-O1",),
+                    on_compile=None) -> str | None:
     """Generate C code for the NLP functions of ``system`` and compile it with gcc (once per
     machine: the shared library is cached under ``directory`` by the hash of its source).
 
     Returns the library path, or None when no working compiler is available (callers then
-    fall back to CasADi's interpreted functions, which are ~1.5-2x slower).
+    fall back to CasADi's interpreted functions, which are ~1.5-2x slower). ``on_compile()`` is
+    called before gcc runs (not when the library is cached).
     """
     import hashlib
     import shutil
@@ -223,6 +226,8 @@ def compile_library(system: System, directory: str | None = None, flags=("-O1",)
         if os.path.exists(lib):
             return lib
         out = os.path.join(tmp, "nlp.so")
+        if on_compile is not None:
+            on_compile()
         try:
             subprocess.run(["gcc", "-fPIC", "-shared", *flags, src, "-o", out, "-lm"],
                            check=True, capture_output=True, timeout=600)

@@ -40,7 +40,7 @@ def test_reference_is_complete(reference):
     assert len(ds) == N and ds.P.shape == (N, 2) and ds.Z.shape == (N, 75)
     assert ds.converged.all()
     assert set(np.unique(ds.label)) <= {0, 1, 2}
-    np.testing.assert_array_equal(ds.label, ds.system.labels(ds.Z))
+    np.testing.assert_array_equal(ds.label, ds.system.classes(ds.Z))
     np.testing.assert_allclose(ds.tf, ds.Z[:, -1])
     assert ds.meta["start_status"].shape == (N, 3)
     assert ds.meta["start_time"].shape == (N, 3)
@@ -121,9 +121,9 @@ def test_settings_mismatch_is_an_error(reference, tmp_path):
     d = tmp_path / "other"
     shutil.copytree(reference.directory, d)
     m = json.loads((d / "manifest.json").read_text())
-    m["settings_hash"] = "0" * 16
+    m["settings_parts"]["ocp"] = "0" * 16
     (d / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(DatasetError, match="OCP settings"):
+    with pytest.raises(DatasetError, match=r"\(OCP settings changed\)"):
         load_dataset(d)
 
 

@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from eval.experiment import ExperimentConfig, huber, load_rollouts, save_rollouts
+from eval.config import ExperimentConfig
+from eval.evaluation import huber, load_rollouts, save_rollouts
 from eval.report import write_table
 from optimal_control.errors import TrajmoeError
 from optimal_control.generate import generate
@@ -32,6 +33,11 @@ def test_train_then_evaluate_through_the_cli(small_data, cli, tmp_path):
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     assert summary["experts"] == 3 and summary["samples"] == int(train.converged.sum())
+    # the sizes come from the system's shipped config (its first MoE row) and are printed
+    first_moe = next(m for m in ExperimentConfig.load("pendulum").models if m.model == "moe")
+    for key in ("classifier_hidden", "regressor_hidden"):
+        assert summary[key] == first_moe.params[key]
+    assert "moe sizes: classifier_hidden" in res.stderr and "pendulum.toml" in res.stderr
     rrd = tmp_path / "eval.rrd"
     res = cli("evaluate", "--model", model, "--data", root / "val", "--json", "--rrd", rrd)
     assert res.returncode == 0, res.stderr
@@ -60,7 +66,12 @@ def test_bad_inputs_are_one_line_exit_2(small_data, cli, tmp_path):
         (("dataset", "info", afile), "is a file"),
         (("train", "--data", tmp_path / "nothing", "--out", tmp_path / "m"), "nothing"),
         (("evaluate", "--model", tmp_path / "nomodel", "--data", root / "val"), "nomodel"),
-        (("reproduce", "pendulum", "--n", "5"), "vehicle only"),
+        (("reproduce", "pendulum", "--n", "5"), "trains on its grid"),
+        (("train", "--data", root / "train", "--out", tmp_path / "m", "--model", "moe",
+          "--hidden", "300"), "--hidden sets a size of --model snn"),
+        (("train", "--data", root / "train", "--out", tmp_path / "m", "--model", "snn",
+          "--classifier-hidden", "5"), "--classifier-hidden sets a size of --model moe"),
+        (("view", afile), "is not a Rerun recording"),
         (("generate", "vehicle", "--out", tmp_path / "g", "--per-class", "-1"), "--per-class"),
         (("reproduce", "rl", "--moe", tmp_path / "nomoe"), "no saved model"),
         (("view", tmp_path / "missing.rrd"), "missing.rrd"),
@@ -91,7 +102,8 @@ def test_configs_load_and_flags_override():
         "snn", "moe-custom", "moe-random", "moe-kmeans-3", "moe-kmeans-4", "moe-kmeans-10",
         "moe-custom-argmax", "moe-custom-softmax-1.0", "moe-custom-softmax-0.1"]
     assert cfg.models[1].params["classifier_hidden"] == [50]
-    assert ExperimentConfig.load("vehicle", workers=1, train_n=500).train_n == 500
+    cfg = ExperimentConfig.load("vehicle", workers=1, train_n=500)
+    assert cfg.data.train_n == 500 and cfg.workers == 1 and cfg.data.validation_n == 10000
     with pytest.raises(TrajmoeError, match="no experiment config"):
         ExperimentConfig.load("nosuch")
 
@@ -123,6 +135,8 @@ settle_time = 1.0
 [rerun]
 successes_logged = 2
 failures_logged = 3
+[report]
+name = "table1"
 [[models]]
 id = "snn"
 model = "snn"
@@ -145,12 +159,12 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
 
     import rerun as rr
 
-    from eval.reproduce import reproduce_pendulum
+    from eval.reproduce import run_config
 
     cfg = tmp_path / "smoke.toml"
     cfg.write_text(SMOKE)
     out = tmp_path / "run"
-    first = reproduce_pendulum(out, config=str(cfg), quiet=True)
+    first = run_config(cfg, out, quiet=True)
     rows = json.loads((out / "table1.json").read_text())
     assert [r["id"] for r in rows] == ["snn", "moe-kmeans-4"]
     assert all(r["n"] == 12 and r["oracle_success"] == 12 for r in rows)
@@ -158,7 +172,7 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
                  "success.png"):
         assert (out / name).stat().st_size > 0, name
     md = (out / "table1.md").read_text()
-    assert "moe-kmeans-4: clusters against the final angle" in md
+    assert "moe-kmeans-4: clusters against the expert classes" in md
     # the .rrd holds one subtree per logged rollout, named by model, index and reason
     reader = rr.chunk.RrdReader(first.files["rrd"])
     entities = {c.entity_path for c in reader.store().stream()}
@@ -179,27 +193,24 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
         np.testing.assert_array_equal(load_model(tmp_path / "serial" / mid).predict(P),
                                       load_model(out / "models" / mid).predict(P))
     t0 = time.perf_counter()
-    again = reproduce_pendulum(out, config=str(cfg), quiet=True)
+    again = run_config(cfg, out, quiet=True)
     assert again.rows == first.rows
     assert time.perf_counter() - t0 < first.seconds
 
 
-def test_expert_plus_cusp_labels_split_classes_and_keep_tiny_parts_whole():
-    from types import SimpleNamespace
+def test_custom_labels_come_from_the_system_labeling_of_the_row(small_data):
+    from eval.config import ModelSpec
+    from eval.experiment import custom_labels
 
-    from eval.experiment import ModelSpec, custom_labels
-
-    train = SimpleNamespace(labels=np.array([0, 0, 0, 1, 1, 1, 2, 2]),
-                            meta={"cusp": np.array([0, 1, 1, 0, 1, 0, 0, 0], bool)})
-    mask = np.ones(8, bool)
-    spec = ModelSpec("m", "moe", {"clustering": "custom", "labels": "expert+cusp"})
-    # class 0 splits (2 cusps), class 1's single cusp stays in it, class 2 has none
-    np.testing.assert_array_equal(custom_labels(spec, train, mask), [0, 1, 1, 2, 2, 2, 3, 3])
+    _, train, _ = small_data
+    mask = train.converged
     plain = ModelSpec("m", "moe", {"clustering": "custom"})
-    np.testing.assert_array_equal(custom_labels(plain, train, mask), train.labels)
-    assert custom_labels(ModelSpec("m", "moe", {"clustering": "kmeans"}), train, mask) is None
-    with pytest.raises(TrajmoeError, match="labels must be one of"):
-        custom_labels(ModelSpec("m", "moe", {"labels": "bogus"}), train, mask)
+    np.testing.assert_array_equal(custom_labels(plain, train.system, train, mask),
+                                  train.system.labels(train.Z[mask], "expert"))
+    assert custom_labels(ModelSpec("m", "moe", {"clustering": "kmeans"}), train.system, train,
+                         mask) is None
+    with pytest.raises(TrajmoeError, match="has no labeling 'bogus'"):
+        custom_labels(ModelSpec("m", "moe", {"labels": "bogus"}), train.system, train, mask)
 
 
 def test_redefined_expert_labels_relabel_on_load_and_retrain_the_custom_moe(small_data, tmp_path):
@@ -207,7 +218,8 @@ def test_redefined_expert_labels_relabel_on_load_and_retrain_the_custom_moe(smal
     the system, `dataset info` says how many changed, and a cached custom MoE is retrained."""
     import dataclasses
 
-    from eval.experiment import ModelSpec, fit_or_load
+    from eval.config import ModelSpec
+    from eval.experiment import fit_or_load
     from optimal_control.dataset import load_dataset
 
     root, train, _ = small_data
@@ -225,3 +237,118 @@ def test_redefined_expert_labels_relabel_on_load_and_retrain_the_custom_moe(smal
     assert (again.labels[conv] == 0).all() and again.info()["relabelled"] == again.relabelled
     model, seconds = fit_or_load(spec, merged, again, tmp_path / "m", 0)
     assert seconds > 0 and (model.labels_ == 0).all()  # retrained on the new labels
+
+
+GOOD = """
+system = "pendulum"
+[data]
+validation_n = 10
+[tracking]
+control_rate = 50.0
+[rerun]
+failures_logged = 3
+[[models]]
+id = "snn"
+model = "snn"
+hidden = [10]
+paper = { success = 1 }
+[[models]]
+id = "moe"
+model = "moe"
+clustering = "custom"
+labels = "expert"
+[defaults.moe]
+classifier_hidden = [5]
+"""
+
+
+@pytest.mark.parametrize("old, new, key, near", [
+    ("[tracking]", "[trackng]", "trackng", "tracking"),
+    ("[data]\nvalidation_n", "[data]\nvalidaton_n", "validaton_n", "validation_n"),
+    ("control_rate = 50.0", "control_rat = 50.0", "control_rat", "control_rate"),
+    ("failures_logged", "failure_logged", "failure_logged", "failures_logged"),
+    ("hidden = [10]", "hiden = [10]", "hiden", "hidden"),
+    ("paper = { success = 1 }", "paper = { sucess = 1 }", "sucess", "success"),
+    ("classifier_hidden = [5]", "clasifier_hidden = [5]", "clasifier_hidden",
+     "classifier_hidden"),
+    ("[defaults.moe]", "[defaults.mo]", "mo", "moe"),
+    ('system = "pendulum"', 'system = "pendulum"\nsed = 1', "sed", "seed"),
+])
+def test_an_unknown_config_key_names_itself_the_file_and_the_nearest_key(tmp_path, old, new,
+                                                                          key, near):
+    path = tmp_path / "exp.toml"
+    path.write_text(GOOD)
+    cfg = ExperimentConfig.load(path)  # the unchanged config parses
+    assert cfg.tracking == {"control_rate": 50.0} and cfg.rerun.failures_logged == 3
+    assert cfg.models[1].params == {"classifier_hidden": [5], "clustering": "custom",
+                                    "labels": "expert"}
+    assert GOOD.count(old) == 1
+    path.write_text(GOOD.replace(old, new))
+    with pytest.raises(TrajmoeError) as err:
+        ExperimentConfig.load(path)
+    msg = str(err.value)
+    assert f"unknown key {key!r}" in msg and str(path) in msg and f"did you mean {near!r}" in msg
+    assert "\n" not in msg
+
+
+def test_a_model_key_of_the_other_estimator_is_refused():
+    from eval.config import estimator_params, parse
+
+    assert "hidden" in estimator_params("snn") and "hidden" not in estimator_params("moe")
+    raw = {"system": "pendulum", "models": [{"id": "m", "model": "moe", "hidden": [3]}]}
+    with pytest.raises(TrajmoeError, match="unknown key 'hidden' in \\[\\[models\\]\\] 'm'"):
+        parse(raw, "x.toml")
+
+
+def test_run_refuses_bad_configs_in_one_line_and_writes_nothing(cli, tmp_path):
+    out = tmp_path / "out"
+    for old, new, needle in [
+        ("[tracking]", "[trackng]", "unknown key 'trackng' in the top level"),
+        ("hidden = [10]", "hiden = [10]", "unknown key 'hiden'"),
+        ('system = "pendulum"', 'system = "acrobot"', "unknown system 'acrobot'"),
+        ('labels = "expert"', 'labels = "nope"', "has no labeling 'nope' (known: expert"),
+    ]:
+        path = tmp_path / "exp.toml"
+        path.write_text(GOOD.replace(old, new))
+        res = cli("run", path, "--out", out)
+        assert res.returncode == 2, (new, res.stderr)
+        assert needle in res.stderr and "Traceback" not in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert not out.exists()
+
+
+def test_one_evaluation_path_for_the_oracle_a_model_and_a_policy(small_data, tmp_path):
+    """``evaluate`` tracks the oracle's and a model's trajectories and runs a policy through
+    the same loop; its cache is reused only under the same key."""
+    from eval.evaluation import Oracle, evaluate
+    from moe import SNN
+    from tracking import Tracker
+    from tracking.gym_env import TaskSpec
+
+    _, train, val = small_data
+    tracker = Tracker(val.system)
+    conv = val.converged
+    cache = tmp_path / "oracle.npz"
+    oracle = evaluate(Oracle(val.Z[conv]), val.P[conv], tracker, cache=cache,
+                      key={"model": "oracle"}, workers=1)
+    assert oracle.n == int(conv.sum()) and oracle.n_success == oracle.n
+    mtime = cache.stat().st_mtime_ns
+    again = evaluate(Oracle(val.Z[conv]), val.P[conv], tracker, cache=cache,
+                     key={"model": "oracle"}, workers=1)
+    np.testing.assert_array_equal(again.rollouts.final_state, oracle.rollouts.final_state)
+    assert cache.stat().st_mtime_ns == mtime  # read, not recomputed
+    evaluate(Oracle(val.Z[conv]), val.P[conv], tracker, cache=cache, key={"model": "other"},
+             workers=1)
+    assert cache.stat().st_mtime_ns != mtime  # another key: recomputed
+    P, Z = train.training_arrays()
+    model = SNN(hidden=(8,), max_epochs=2, random_state=0).fit(P, Z)
+    ev = evaluate(model, val.P, tracker, exact=val.Z, exact_mask=conv, workers=1)
+    assert ev.validation_error == pytest.approx(huber(model.predict(val.P)[conv], val.Z[conv]))
+    np.testing.assert_array_equal(ev.predictions, model.predict(val.P))
+    task = TaskSpec.make(val.system)
+    policy = evaluate(lambda obs, lo, hi: np.zeros((len(obs), 1)), val.P[:5], tracker,
+                      task=task, workers=1)
+    assert policy.predictions is None and policy.n == 5
+    r = policy.rollouts
+    assert (r.steps[~r.reached] == task.max_steps).all() and (r.steps[r.reached] < 100).all()
+    assert np.isfinite(policy.rollouts.returns).all()

@@ -1,6 +1,7 @@
 """The System spec, the registry and its plugin defects, physics validation, dm_control."""
 
 import json
+import os
 import textwrap
 
 import numpy as np
@@ -12,21 +13,27 @@ from tracking.dmc import environment
 from tracking.physics_check import validate_system
 
 BUILTINS = ["pendulum", "vehicle"]
+#: a plugin that states only the required fields (tests/minimal_system.py)
+MINIMAL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "minimal_system.py")
 
 
 def registered():
     return [e.name for e in Registry().entries() if e.healthy]
 
 
-# -- conformance: the same checks over every registered system ------------------------------
-@pytest.mark.parametrize("name", registered())
+def conformance():
+    return [*registered(), MINIMAL]
+
+
+# -- conformance: the same checks over every registered system and the minimal plugin --------
+@pytest.mark.parametrize("name", conformance())
 def test_every_registered_system_passes_physics_validation(name):
     report = validate_system(get_system(name), n=1000, n_sequences=3)
     assert report.passed, report.to_dict()
     assert report.derivative_samples == 1000
 
 
-@pytest.mark.parametrize("name", registered())
+@pytest.mark.parametrize("name", conformance())
 def test_trajectory_layout_round_trips(name):
     s = get_system(name)
     rng = np.random.default_rng(0)
@@ -36,7 +43,7 @@ def test_trajectory_layout_round_trips(name):
     np.testing.assert_array_equal(s.pack(X, U, tf), Z)
 
 
-@pytest.mark.parametrize("name", registered())
+@pytest.mark.parametrize("name", conformance())
 def test_dm_control_environment_matches_the_system(name):
     s = get_system(name)
     env = environment(s, random=3, control_timestep=0.02)
@@ -95,7 +102,7 @@ def test_expert_labels_recover_the_goal():
     X = np.zeros((3, 25, 2))
     X[:, -1, 0] = [-np.pi, np.pi, 3 * np.pi]
     Z = p.pack(X, np.zeros((3, 24, 1)), np.ones(3))
-    np.testing.assert_array_equal(p.labels(Z), [0, 1, 2])
+    np.testing.assert_array_equal(p.classes(Z), [0, 1, 2])
 
 
 def test_vehicle_direction_is_how_the_trajectory_arrives():
@@ -109,7 +116,7 @@ def test_vehicle_direction_is_how_the_trajectory_arrives():
     X[3, :-1, 3] = -2.0
     Z = veh.pack(X, np.zeros((4, 24, 2)), np.ones(4))
     assert X[1, :, 3].sum() > 0
-    np.testing.assert_array_equal(veh.labels(Z), [2, 3, 4, 1])
+    np.testing.assert_array_equal(veh.classes(Z), [2, 3, 4, 1])
 
 
 def test_success_wraps_any_upright():
@@ -272,3 +279,107 @@ def test_validate_exits_1_outside_tolerance(tmp_path, cli):
     res = cli("validate-system", f"{f}:make_system")
     assert res.returncode == 1, res.stdout + res.stderr
     assert "FAIL" in res.stdout and "max relative error" in res.stdout
+
+
+def test_registry_loads_only_the_requested_plugin(tmp_path, cli):
+    """An installed plugin whose import leaves a mark: `generate pendulum` never imports it,
+    `trajmoe systems` does (and lists it)."""
+    dist = tmp_path / "markplugin-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: markplugin\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[trajmoe.systems]\nmarked = markplugin_mod:make\n")
+    mark = tmp_path / "imported"
+    (tmp_path / "markplugin_mod.py").write_text(textwrap.dedent(f"""
+        import dataclasses
+        open({str(mark)!r}, "a").write("x")
+        def make():
+            from optimal_control.systems.pendulum import make_system
+            return dataclasses.replace(make_system(), name="marked")
+    """))
+    env = {"PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    res = cli("generate", "pendulum", "--split", "validation", "--n", 2, "--out",
+              tmp_path / "ds", "--no-codegen", "--quiet", env=env)
+    assert res.returncode == 0, res.stderr
+    assert not mark.exists()
+    res = cli("systems", "--json", env=env)
+    assert res.returncode == 0 and mark.read_text() == "x"  # imported once
+    assert {r["name"]: r["healthy"] for r in json.loads(res.stdout)}["marked"]
+
+
+def test_get_system_builds_once_per_process():
+    assert get_system("pendulum") is get_system("pendulum")
+
+
+def test_dm_control_environment_of_an_mjcf_with_relative_includes(tmp_path):
+    """The MJCF is compiled from its path, so includes resolve beside the file."""
+    import dataclasses
+
+    from tests.minimal_system import make_system
+
+    (tmp_path / "common").mkdir()
+    (tmp_path / "common" / "options.xml").write_text(
+        '<mujoco><option timestep="0.01" integrator="RK4"/></mujoco>')
+    (tmp_path / "common" / "arm.xml").write_text(textwrap.dedent("""
+        <mujoco><body name="arm">
+          <joint name="hinge" type="hinge" axis="0 1 0"/>
+          <inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/>
+        </body></mujoco>"""))
+    path = tmp_path / "hinge.xml"
+    path.write_text(textwrap.dedent("""
+        <mujoco model="hinge">
+          <include file="common/options.xml"/>
+          <worldbody><include file="common/arm.xml"/></worldbody>
+          <actuator><motor joint="hinge" ctrlrange="-1 1" ctrllimited="true"/></actuator>
+        </mujoco>"""))
+    s = dataclasses.replace(make_system(), mjcf=str(path), _cache={})
+    env = environment(s, random=0, control_timestep=0.02)
+    x0 = env.reset().observation["state"]
+    x1 = env.step(np.array([1.0])).observation["state"]
+    # one 20 ms step of theta'' = 1 from x0 (exact for RK4 on a double integrator)
+    np.testing.assert_allclose(x1, [x0[0] + 0.02 * x0[1] + 0.0002, x0[1] + 0.02], atol=1e-12)
+    # the same model as the self-contained string, by the compiled-model hash
+    assert s.settings_parts()["mjcf"] == make_system().settings_parts()["mjcf"]
+
+
+def test_openloop_check_stops_at_joint_limits_and_state_bounds():
+    """A hinge limited to |q| <= 0.6 in its MJCF: the open loop stops before the limit (where
+    MuJoCo's limit force would part it from the planning model) and says so."""
+    import dataclasses
+
+    from tests.minimal_system import MJCF, make_system
+    from tracking.physics_check import openloop_runs
+
+    limited = MJCF.replace('type="hinge"', 'type="hinge" limited="true" range="-34 34"')
+    s = dataclasses.replace(make_system(), mjcf=limited, _cache={})
+    runs = openloop_runs(s, n_sequences=3)
+    limits = {"joint 'hinge' reached its MJCF limit " + v for v in ("0.593412", "-0.593412")}
+    assert all(r.limit in limits for r in runs), runs  # 34 degrees
+    assert all(0 < r.stopped_at < 3.0 and r.error < 1e-12 for r in runs)
+    report = validate_system(s, oracle=0)
+    assert report.passed and len(report.openloop_limits) == 3
+    assert "stopped at" in report.openloop_limits[0]
+    bounded = dataclasses.replace(make_system(), ocp=dataclasses.replace(
+        make_system().ocp, x_lower=(-np.inf, -0.3), x_upper=(np.inf, 0.3)), _cache={})
+    assert {r.limit for r in openloop_runs(bounded, n_sequences=3)} <= {
+        "state 'qdot' reached its OCP bound 0.3", "state 'qdot' reached its OCP bound -0.3"}
+
+
+def test_derived_success_error_equals_the_former_explicit_ones():
+    """The pendulum and vehicle used to state these formulas; the derived nearest-goal error
+    agrees to round-off and gives the same success flags."""
+    from optimal_control.system import wrap_angle
+
+    rng = np.random.default_rng(0)
+    former = {
+        "pendulum": lambda x: np.hypot(wrap_angle(x[:, 0] - np.pi), x[:, 1]),
+        "vehicle": lambda x: np.sqrt(x[:, 0] ** 2 + x[:, 1] ** 2 + wrap_angle(x[:, 2]) ** 2
+                                     + x[:, 3] ** 2),
+    }
+    for name, formula in former.items():
+        s = get_system(name)
+        goals = np.array([[t for t in g.target] for g in s.ocp.goals])
+        X = np.concatenate([rng.uniform(-8, 8, (20000, s.nx)),
+                            goals.repeat(5000, 0) + rng.normal(0, 0.2, (5000 * len(goals), s.nx))])
+        err, ok = s.succeeded(X)
+        np.testing.assert_allclose(err, formula(X), rtol=0, atol=1e-14)
+        np.testing.assert_array_equal(ok, formula(X) < s.success_tolerance)
