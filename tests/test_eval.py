@@ -100,8 +100,13 @@ def test_configs_load_and_flags_override():
     cfg = ExperimentConfig.load("pendulum")
     assert [m.id for m in cfg.models] == [
         "snn", "moe-custom", "moe-random", "moe-kmeans-3", "moe-kmeans-4", "moe-kmeans-10",
-        "moe-custom-argmax", "moe-custom-softmax-1.0", "moe-custom-softmax-0.1"]
-    assert cfg.models[1].params["classifier_hidden"] == [50]
+        "moe-custom-argmax", "moe-custom-softmax-1.0", "moe-custom-softmax-0.1", "moe-auto"]
+    # the authors' code's sizes (issue 14), the coupled MoE's own
+    assert cfg.models[1].params["classifier_hidden"] == [100]
+    assert cfg.models[1].params["regressor_hidden"] == "scaled:300"
+    assert (cfg.models[2].params["k"], cfg.models[2].params["regressor_hidden"]) == (5, [60])
+    assert cfg.models[0].authors_code == {"success_rate": 0.863}
+    assert cfg.report.strict_tolerance == 0.1 and len(cfg.report.notes) == 3
     cfg = ExperimentConfig.load("vehicle", workers=1, train_n=500)
     assert cfg.data.train_n == 500 and cfg.workers == 1 and cfg.data.validation_n == 10000
     with pytest.raises(TrajmoeError, match="no experiment config"):
@@ -137,12 +142,15 @@ successes_logged = 2
 failures_logged = 3
 [report]
 name = "table1"
+strict_tolerance = 0.1
+notes = ["A difference on purpose."]
 [[models]]
 id = "snn"
 model = "snn"
 hidden = [40]
 max_epochs = 30
 paper = { validation_error = 0.046, success = 717 }
+authors_code = { success_rate = 0.863 }
 [[models]]
 id = "moe-kmeans-4"
 model = "moe"
@@ -150,6 +158,11 @@ clustering = "kmeans"
 k = 4
 max_epochs = 30
 paper = { validation_error = 0.029, success = 1000 }
+[[models]]
+id = "moe-auto"
+model = "moe"
+clustering = "auto"
+max_epochs = 30
 """
 
 
@@ -166,17 +179,23 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
     out = tmp_path / "run"
     first = run_config(cfg, out, quiet=True)
     rows = json.loads((out / "table1.json").read_text())
-    assert [r["id"] for r in rows] == ["snn", "moe-kmeans-4"]
+    assert [r["id"] for r in rows] == ["snn", "moe-kmeans-4", "moe-auto"]
     assert all(r["n"] == 12 and r["oracle_success"] == 12 for r in rows)
     for name in ("table1.md", "fig1_theta_f.png", "fig1c_clusters.png", "final_state_error.png",
-                 "success.png"):
+                 "success.png", "fig1c_auto_groups.png"):
         assert (out / name).stat().st_size > 0, name
     md = (out / "table1.md").read_text()
     assert "moe-kmeans-4: clusters against the expert classes" in md
+    # the system's tolerance, the stricter one beside it, the authors' code, the notes
+    assert "| success (< 0.5) | success (< 0.1) |" in md and "| authors' code |" in md
+    errors = np.load(out / "rollouts" / "snn.npz")["error"]
+    assert rows[0]["success_strict"] == int(np.sum(errors < 0.1)) <= rows[0]["success"]
+    assert "| 0.863 |" in md and "- A difference on purpose." in md
+    assert "## moe-auto: the groups found from the data" in md and "adjusted Rand" in md
     # the .rrd holds one subtree per logged rollout, named by model, index and reason
     reader = rr.chunk.RrdReader(first.files["rrd"])
     entities = {c.entity_path for c in reader.store().stream()}
-    for mid in ("snn", "moe-kmeans-4"):
+    for mid in ("snn", "moe-kmeans-4", "moe-auto"):
         assert any(e.startswith(f"/rollouts/{mid}/") for e in entities), mid
     # models trained two at a time in processes equal those trained one after the other
     import dataclasses
