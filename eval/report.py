@@ -158,6 +158,11 @@ def difference_notes(rows: list[dict], result, tol: float, kinds: dict) -> list[
             line += (f" {near} of its {len(failed)} failures are near misses (final error "
                      f"below {2 * tol:g}, twice the tolerance); median failed error "
                      f"{np.median(failed):.3g}.")
+        rate = r.get("authors_code_success_rate")
+        if rate is not None:
+            line += (f" The authors' own code's published rate for this model is {rate:.3f} "
+                     f"({round(rate * r['n'])} of {r['n']}), "
+                     f"{'above' if rate * r['n'] > ps else 'below'} the paper's {ps}.")
         own = result.own_class.get(r["id"])
         if own is not None and err is not None and r["success"] < r["n"]:
             failed, abs_error = err >= tol, result.abs_error[r["id"]]
