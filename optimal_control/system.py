@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from optimal_control.errors import SystemDefinitionError, TrajmoeError
+from optimal_control.mjcf_dynamics import MjcfDynamics
 
 Array = np.ndarray
 
@@ -246,11 +247,15 @@ class System:
             files) and cannot be compiled into the model hash with its includes.
         state_names / control_names: one name per OCP state / control entry.
         angle_states: indices of states that are angles (wrapped when compared).
-        dynamics: ``dynamics(x, u) -> xdot`` on CasADi symbols (the planning model).
         ocp, sampling: see their classes (bounds, cost weights, goals; the sampling box).
         success_tolerance: success is ``success_error`` below it.
 
     Derived unless given:
+        dynamics: the planning model. Default ``"mjcf"``: derived from the compiled MJCF
+            (``optimal_control.mjcf_dynamics``; ``MjcfDynamics(contacts="ignore")`` to plan
+            through collision geoms that never touch); the state must then be (qpos, qvel) and
+            the controls ``ctrl``, the OCP's control bounds lie inside the ctrlranges, and joint
+            limits become state bounds. Or ``dynamics(x, u) -> xdot`` on CasADi symbols.
         mujoco: ``joint_state_map(nx // 2)``: the state is (qpos, qvel) and the controls are
             ``ctrl``.
         validation: ``Validation()`` (derivative rtol 1e-6, 3 s open loop to 1e-6).
@@ -271,10 +276,10 @@ class System:
     state_names: tuple[str, ...]
     control_names: tuple[str, ...]
     angle_states: tuple[int, ...]
-    dynamics: Callable[[Any, Any], Any]
     ocp: OCP
     sampling: Sampling
     success_tolerance: float
+    dynamics: Callable[[Any, Any], Any] | str | MjcfDynamics = "mjcf"
     mujoco: MujocoMap | None = None
     validation: Validation = field(default_factory=Validation)
     success_error: Callable[[Array], Array] | None = None
@@ -355,7 +360,13 @@ class System:
             import casadi as ca
 
             x, u = ca.SX.sym("state", self.nx), ca.SX.sym("control", self.nu)
-            xdot = ca.vertcat(self.dynamics(x, u))
+            if isinstance(self.dynamics, MjcfDynamics):
+                from optimal_control.mjcf_dynamics import dynamics_from_mjcf
+
+                derived = dynamics_from_mjcf(self.model(), contacts=self.dynamics.contacts)
+                xdot = derived(x, u)
+            else:
+                xdot = ca.vertcat(self.dynamics(x, u))
             if xdot.shape != (self.nx, 1):
                 raise SystemDefinitionError(
                     f"system {self.name!r}: dynamics(x, u) must return {self.nx} entries, "
@@ -446,6 +457,9 @@ class System:
         out = dataclasses.replace(
             self, name=f"{self.name}[{tag}]" if tag else self.name,
             mjcf=root.to_xml_string(), _cache={},
+            # a derived planning model stays the nominal one (not re-derived from the variant)
+            dynamics=self.dynamics_function() if isinstance(self.dynamics, MjcfDynamics)
+            else self.dynamics,
         )
         want = self.model().body_mass * mass_scale
         got = out.model().body_mass
@@ -628,6 +642,30 @@ def _looks_like_xml(s: str) -> bool:
     return isinstance(s, str) and s.lstrip().startswith("<")
 
 
+def _check_derived_dynamics(s: System, fail) -> None:
+    """A system planning on its MJCF: supported features, state (qpos, qvel), controls ctrl
+    within the ctrlranges; the joint limits tighten the OCP's state bounds."""
+    from optimal_control.mjcf_dynamics import check_supported, joint_limit_bounds
+
+    model = s.model()
+    check_supported(model, contacts=s.dynamics.contacts)
+    if s.nx != model.nq + model.nv or s.nu != model.nu:
+        fail("dynamics", f"'mjcf' needs (qpos, qvel) states and ctrl controls: "
+                         f"{model.nq + model.nv} states and {model.nu} controls, got {s.nx} and "
+                         f"{s.nu}")
+    lo, hi = model.actuator_ctrlrange.T
+    limited = model.actuator_ctrllimited.astype(bool)
+    if np.any(limited & ((np.asarray(s.ocp.u_lower) < lo) | (np.asarray(s.ocp.u_upper) > hi))):
+        fail("ocp.u_lower", f"must lie inside the actuators' ctrlrange {lo.tolist()} / "
+                            f"{hi.tolist()} (MuJoCo clamps ctrl; the planning model does not)")
+    q_lo, q_hi = joint_limit_bounds(model)
+    pad = np.full(model.nv, np.inf)
+    x_lo = np.maximum(s.ocp.x_lower, np.concatenate([q_lo, -pad]))
+    x_hi = np.minimum(s.ocp.x_upper, np.concatenate([q_hi, pad]))
+    object.__setattr__(s, "ocp", dataclasses.replace(
+        s.ocp, x_lower=tuple(x_lo.tolist()), x_upper=tuple(x_hi.tolist())))
+
+
 def _check_system(s: System) -> None:
     """Validate the fields of a System; raise SystemDefinitionError naming the field."""
 
@@ -651,10 +689,14 @@ def _check_system(s: System) -> None:
     nx, nu = len(s.state_names), len(s.control_names)
     if not all(isinstance(i, int) and 0 <= i < nx for i in s.angle_states):
         fail("angle_states", f"must be state indices in [0, {nx}), got {s.angle_states!r}")
+    if s.dynamics == "mjcf":
+        object.__setattr__(s, "dynamics", MjcfDynamics())
     for fname in ("dynamics", "success_error", "expert_labels"):
         v = getattr(s, fname)
+        if isinstance(v, MjcfDynamics) and fname == "dynamics":
+            continue
         if not callable(v) and not (v is None and fname != "dynamics"):
-            fail(fname, f"must be callable, got {type(v).__name__}")
+            fail(fname, f"must be callable, 'mjcf' or MjcfDynamics, got {type(v).__name__}")
     if s.mujoco is None:
         if nx % 2:
             fail("mujoco", f"must be given: {nx} states are not (qpos, qvel) of equal sizes")
@@ -707,6 +749,9 @@ def _check_system(s: System) -> None:
         fail("ocp.initial_guess", "must be callable or None")
     if not o.guesses:
         fail("ocp.guesses", "must name at least one initial guess")
+
+    if isinstance(s.dynamics, MjcfDynamics):
+        _check_derived_dynamics(s, fail)
 
     sm = s.sampling
     if len(sm.lower) != nx or len(sm.upper) != nx:

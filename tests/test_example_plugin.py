@@ -17,9 +17,9 @@ pytest.importorskip(
 
 import mujoco  # noqa: E402
 import trajmoe_cartpole  # noqa: E402
-from trajmoe_cartpole import cartpole as cp  # noqa: E402
 
 from optimal_control.registry import GROUP, Registry  # noqa: E402
+from tests import hand_models  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -50,11 +50,11 @@ def test_spec_matches_the_mjcf(system):
     assert system.state_names == ("x", "theta", "xdot", "thetadot")
     # the module's physical constants are the MJCF's
     cart, pole = model.body("cart"), model.body("pole")
-    np.testing.assert_allclose(cart.mass, [cp.CART_MASS])
-    np.testing.assert_allclose(pole.mass, [cp.POLE_MASS])
-    np.testing.assert_allclose(pole.ipos, [0, 0, -cp.POLE_COM])
-    np.testing.assert_allclose(pole.inertia[:2], [cp.POLE_INERTIA] * 2)
-    np.testing.assert_allclose(model.opt.gravity, [0, 0, -cp.GRAVITY])
+    np.testing.assert_allclose(cart.mass, [hand_models.CART_MASS])
+    np.testing.assert_allclose(pole.mass, [hand_models.POLE_MASS])
+    np.testing.assert_allclose(pole.ipos, [0, 0, -hand_models.POLE_COM])
+    np.testing.assert_allclose(pole.inertia[:2], [hand_models.POLE_INERTIA] * 2)
+    np.testing.assert_allclose(model.opt.gravity, [0, 0, -hand_models.GRAVITY])
     # the actuator's range is the OCP's control box; no damping, armature, friction, contacts
     u_box = [system.ocp.u_lower[0], system.ocp.u_upper[0]]
     np.testing.assert_allclose(model.actuator_ctrlrange[0], u_box)

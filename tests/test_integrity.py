@@ -16,8 +16,8 @@ PLUGIN = textwrap.dedent("""
     def make_system():
         s = pendulum.make_system()
         s = dataclasses.replace(s.variant(mass_scale={mass}), name="pend2")
-        return dataclasses.replace(
-            s, dynamics=lambda x, u: pendulum.dynamics(x, {gain} * u), _cache={{}})
+        nominal = s.dynamics_function()
+        return dataclasses.replace(s, dynamics=lambda x, u: nominal(x, {gain} * u), _cache={{}})
 """)
 
 

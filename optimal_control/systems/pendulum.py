@@ -1,5 +1,8 @@
 """Pendulum swing-up (paper §III): theta'' = u - sin(theta), |u| <= 1, J = tf + int u^2 dt.
 
+The planning model is derived from ``pendulum.xml`` (a unit point mass at unit length on a hinge,
+gravity 1: exactly the ODE above; tests/hand_models.py keeps the hand-written one as reference).
+
 theta = 0 hangs down; the goal is any upright (2k+1)pi. From the box theta0 in [0, 2pi] the
 optimum ends at -pi, pi or 3pi: three homotopy classes, hence three experts.
 """
@@ -15,12 +18,6 @@ from optimal_control.system import OCP, Goal, ReportFigures, RLTask, Sampling, S
 
 GOAL_ANGLES = (-np.pi, np.pi, 3 * np.pi)
 SUCCESS_TOLERANCE = 0.1  # ||(wrap(theta_f - pi), omega_f)||_2, rad and rad/s (the default error)
-
-
-def dynamics(x, u):
-    import casadi as ca
-
-    return ca.vertcat(x[1], u[0] - ca.sin(x[0]))
 
 
 def initial_guess(x0, goal: Goal, guess: str, n_knots: int):
@@ -39,7 +36,6 @@ def make_system() -> System:
         state_names=("theta", "omega"),
         control_names=("torque",),
         angle_states=(0,),
-        dynamics=dynamics,
         ocp=OCP(
             tf_bounds=(0.1, 15.0),
             u_lower=(-1.0,),

@@ -3,16 +3,9 @@
 State (x, theta, xdot, thetadot), control the horizontal force F on the cart. theta = 0 hangs
 straight down, positive theta swings the pole toward +x, upright is theta = +-pi.
 
-Planning model: the exact rigid-body dynamics of ``cartpole.xml`` (a cart of mass M on a
-frictionless slide, a uniform rod of mass m, centre of mass at l below the hinge, inertia I about
-its centre; no damping, no friction, no contacts, armature 0). With s = sin(theta),
-c = cos(theta) the Lagrangian gives
-
-    [M + m      m l c    ] [xddot    ]   [F + m l s thetadot^2]
-    [m l c      m l^2 + I] [thetaddot] = [-m g l s            ]
-
-solved here in closed form (the determinant is >= (M + m) I + M m l^2 > 0 everywhere). MuJoCo
-computes the same equations, so ``qacc`` agrees to round-off (~1e-14 relative).
+Planning model: derived from ``cartpole.xml`` (``System`` default ``dynamics="mjcf"``): a cart
+of mass 1 kg on a frictionless slide, a uniform 0.3 kg rod of length 1 m on an undamped hinge, no
+contacts. The former hand-written Lagrangian model (tests/hand_models.py) equals it to round-off.
 
 OCP: min tf + R int F^2 dt, |F| <= 20 N, |x| <= 2 m (the track), tf in [0.5, 10] s, terminal
 state x = xdot = thetadot = 0 and theta = -pi or +pi: two homotopy classes, swinging up through
@@ -41,13 +34,6 @@ import numpy as np
 
 from optimal_control.system import OCP, Goal, Sampling, System
 
-# Physical parameters. They must equal cartpole.xml (tests/test_example_plugin.py checks it).
-CART_MASS = 1.0  # M, kg
-POLE_MASS = 0.3  # m, kg (uniform rod, length 1 m)
-POLE_COM = 0.5  # l, m: hinge to the rod's centre of mass
-POLE_INERTIA = POLE_MASS * 1.0**2 / 12.0  # I, kg m^2: about the centre of mass, m L^2 / 12
-GRAVITY = 9.81  # g, m/s^2
-
 FORCE_MAX = 20.0  # N; = the actuator's ctrlrange
 TRACK = 2.0  # m; |x| <= TRACK in the OCP (the MuJoCo slide is unlimited, see cartpole.xml)
 EFFORT_WEIGHT = 0.01  # R in J = tf + R int F^2 dt (1 s of time ~ 10 N held for 1 s)
@@ -68,21 +54,6 @@ def mjcf_path() -> str:
     (``trajmoe validate-system path/to/cartpole.py:make_system``).
     """
     return str(Path(__file__).with_name("cartpole.xml"))
-
-
-def dynamics(x, u):
-    """xdot = f(x, u) on CasADi symbols: x = (x, theta, xdot, thetadot), u = (F,)."""
-    import casadi as ca
-
-    M, m, lc, Ic, g = CART_MASS, POLE_MASS, POLE_COM, POLE_INERTIA, GRAVITY
-    s, c = ca.sin(x[1]), ca.cos(x[1])
-    thetadot, force = x[3], u[0]
-    a = force + m * lc * s * thetadot**2  # generalised force on x, with the centrifugal term
-    b = -m * g * lc * s  # generalised force on theta (gravity)
-    det = (M + m) * (m * lc**2 + Ic) - (m * lc * c) ** 2
-    xddot = ((m * lc**2 + Ic) * a - m * lc * c * b) / det
-    thetaddot = ((M + m) * b - m * lc * c * a) / det
-    return ca.vertcat(x[2], thetadot, xddot, thetaddot)
 
 
 def initial_guess(x0, goal: Goal, guess: str, n_knots: int):
@@ -118,7 +89,6 @@ def make_system() -> System:
         state_names=("x", "theta", "xdot", "thetadot"),
         control_names=("force",),
         angle_states=(1,),
-        dynamics=dynamics,
         ocp=OCP(
             tf_bounds=(0.5, 10.0),
             u_lower=(-FORCE_MAX,),
@@ -139,17 +109,16 @@ def make_system() -> System:
             train_n=10_000,
             validation_n=1_000,
         ),
-        # derived: the OCP state is (qpos, qvel) = (x, theta, xdot, thetadot) and ctrl is the
-        # force, so the MuJoCo map is joint_state_map(nq=2); the success error is the distance to
-        # the nearest goal with theta wrapped; the expert label the goal the final knot reaches;
-        # 25 knots, 2 RK4 substeps. The validation tolerances are the defaults too:
-        # Measured (trajmoe validate-system): xdot agrees to 2e-15 relative
-        # (1.9e-15 at 2000 samples in the box; 2.4e-15 at 20000 in |x| <= 2, any theta,
-        # |xdot| <= 5, |thetadot| <= 15); the open loop (CasADi RK4 at 2 ms vs mj_step, RK4 at
-        # 2 ms; each sequence stops where the cart reaches the track bound |x| = 2, after 0.5 to
-        # 1.3 s of the 3 s) to 1.6e-15. 1e-6 keeps 9 orders of margin, yet every mass off by
-        # 1e-6 relative moves the open loop by 5.6e-6 (off by 1e-8: 5.6e-8).
+        # derived: the planning model from the MJCF; the OCP state is (qpos, qvel) = (x, theta,
+        # xdot, thetadot) and ctrl is the force, so the MuJoCo map is joint_state_map(nq=2); the
+        # success error is the distance to the nearest goal with theta wrapped; the expert label
+        # the goal the final knot reaches; 25 knots, 2 RK4 substeps; the validation tolerances
         # (Validation(derivative_rtol=1e-6, openloop_horizon=3.0, openloop_tol=1e-6)).
+        # Measured (trajmoe validate-system, derived model): xdot agrees to 9.9e-16 relative at
+        # 1000 samples; the open loop (CasADi RK4 at 2 ms vs mj_step, RK4 at 2 ms; each
+        # sequence stops where the cart reaches the track bound |x| = 2, after 0.5 to 1.3 s of
+        # the 3 s) to 8.9e-16. 1e-6 keeps 9 orders of margin, yet every mass off by 1e-6
+        # relative moves the open loop by 5.6e-6 (measured with the former hand-written model).
         success_tolerance=SUCCESS_TOLERANCE,
         description="cart-pole swing-up to either upright (example plugin); 2 homotopy classes",
     )
