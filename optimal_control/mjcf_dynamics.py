@@ -311,4 +311,4 @@ def dynamics_from_mjcf(model, *, contacts: str = "refuse", name: str = "mjcf_f")
         tau += qfrc_act
 
     qacc = ca.solve(M, tau - bias)
-    return ca.Function(name, [x, u], [ca.vertcat(qd, qacc)], ["x", "u"], ["xdot"])
+    return ca.Function(name, [x, u], [ca.vertcat(qd, qacc)], ["state", "control"], ["state_rate"])

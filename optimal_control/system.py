@@ -645,10 +645,13 @@ def _looks_like_xml(s: str) -> bool:
 def _check_derived_dynamics(s: System, fail) -> None:
     """A system planning on its MJCF: supported features, state (qpos, qvel), controls ctrl
     within the ctrlranges; the joint limits tighten the OCP's state bounds."""
-    from optimal_control.mjcf_dynamics import check_supported, joint_limit_bounds
+    from optimal_control.mjcf_dynamics import UnsupportedModel, check_supported, joint_limit_bounds
 
     model = s.model()
-    check_supported(model, contacts=s.dynamics.contacts)
+    try:
+        check_supported(model, contacts=s.dynamics.contacts)
+    except UnsupportedModel as exc:
+        fail("dynamics", f"'mjcf': {exc}")
     if s.nx != model.nq + model.nv or s.nu != model.nu:
         fail("dynamics", f"'mjcf' needs (qpos, qvel) states and ctrl controls: "
                          f"{model.nq + model.nv} states and {model.nu} controls, got {s.nx} and "

@@ -155,7 +155,8 @@ DEFECTS = {
         from optimal_control.systems.vehicle import make_system as _veh
         from optimal_control.systems.pendulum import make_system as _make
         def make_system():
-            return dataclasses.replace(_make(), name="dimmismatch", mjcf=_veh().mjcf)
+            return dataclasses.replace(_make(), name="dimmismatch", mjcf=_veh().mjcf,
+                                       dynamics=lambda x, u: x)
     """),
 }
 
