@@ -4,14 +4,17 @@ The state is x = (qpos, qvel) and the control u = ctrl, for models of hinge and 
 with joint-transmission actuators. The equations are MuJoCo's smooth dynamics with constraints
 inactive:
 
-    M(q) qacc = qfrc_actuator + qfrc_passive - c(q, qvel)
+    M(q) qacc = qfrc_actuator + qfrc_passive - c(q, qvel) - dV/dq
 
 built from the ``MjModel`` fields (the compiler has resolved defaults, includes and geom
-inertias). M is assembled from the body Jacobians (M = sum_b J_b' diag(m_b, I_b) J_b, plus
-armature) and c by Newton-Euler on the same Jacobians (the velocity-product accelerations
-come from CasADi's forward-mode derivative, ``jtimes``), then ``ca.solve`` (QR). For the
-few-joint systems planned here a composite-inertia solve gives a smaller expression graph than
-an articulated-body pass and is simpler to check; both are O(nv^3) or less at nv <= 10.
+inertias). M comes from the composite-rigid-body algorithm over one frame per joint, c from the
+Christoffel symbols of M (one CasADi Jacobian of M), V is the gravitational potential, and
+qacc from a symbolic L'DL factorisation of M (MuJoCo's order: leaves first). Why not the
+articulated-body algorithm or Newton-Euler: for the few-joint systems planned here these give
+the smallest expressions (IPOPT's cost is evaluating them and their derivatives): composite
+masses stay numbers, velocity terms that cancel in exact arithmetic cancel in the graph, and a
+leaf's constant inertia stays a constant. On the cart-pole the derived f(x, u) has 30 CasADi
+instructions, the hand-written closed form 33 (bench/derived_dynamics.py times IPOPT on both).
 
 What it does not reproduce it refuses (``UnsupportedModel``, one message listing every feature
 and where it is). Rules:
@@ -32,7 +35,7 @@ and where it is). Rules:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -208,11 +211,194 @@ def _quat_mat(q) -> np.ndarray:
 
 
 def _rotation(axis: np.ndarray, angle):
-    """Rodrigues: rotation by ``angle`` about the unit ``axis`` (CasADi)."""
+    """Rotation by ``angle`` about the unit ``axis``, a a' + (I - a a') cos + [a]x sin, built
+    entry by entry so that zero and unit terms vanish from the expression (CasADi)."""
     import casadi as ca
 
-    k = ca.DM([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return ca.DM.eye(3) + ca.sin(angle) * k + (1 - ca.cos(angle)) * (k @ k)
+    c, s = ca.cos(angle), ca.sin(angle)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    aa = np.outer(axis, axis)
+    out = ca.SX.zeros(3, 3)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = aa[i, j] + (float(i == j) - aa[i, j]) * c + k[i, j] * s
+    return out
+
+
+def _cross(v):
+    """The 3x3 matrix of v x (CasADi)."""
+    import casadi as ca
+
+    return ca.vertcat(ca.horzcat(0, -v[2], v[1]), ca.horzcat(v[2], 0, -v[0]),
+                      ca.horzcat(-v[1], v[0], 0))
+
+
+@dataclass
+class _Frame:
+    """One dof's joint frame: origin on the joint's anchor, axes those of its body once the
+    joint has moved; ``E`` (axes, columns) and ``r`` (origin) in the parent frame's coordinates,
+    ``S`` the motion subspace (angular, linear). The bodies riding on the frame (fixed in it)
+    are summed in ``mass``, ``moment`` (sum of m c) and ``inertia`` (about the origin)."""
+
+    parent: int  # the parent dof's frame, -1 for the world
+    E: object
+    r: object
+    S: np.ndarray
+    mass: float = 0.0
+    moment: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    inertia: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+
+
+def _joint_frames(model, q) -> list[_Frame]:
+    """One frame per dof, in dof order (parents first), with the MuJoCo kinematics: a body's
+    frame is placed by body_pos/body_quat in its parent's, then each of its joints in turn
+    rotates it about (hinge) or slides it along (slide) its axis through jnt_pos, by
+    q - qpos0. Each body is held as (frame, origin, axes) in its last joint's frame."""
+    import casadi as ca
+    import mujoco
+
+    hinge = int(mujoco.mjtJoint.mjJNT_HINGE)
+    frames: list[_Frame] = []
+    # per body: (frame index, body origin, body axes) in that frame's coordinates
+    place = [(-1, np.zeros(3), np.eye(3))] + [None] * (model.nbody - 1)
+    for b in range(1, model.nbody):
+        frame, origin, axes = place[model.body_parentid[b]]
+        origin = origin + axes @ model.body_pos[b]
+        axes = axes @ _quat_mat(model.body_quat[b])
+        for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
+            i, axis, anchor = model.jnt_qposadr[j], model.jnt_axis[j], model.jnt_pos[j]
+            dq = q[i] - model.qpos0[i]
+            r = ca.SX(origin + axes @ anchor)
+            if model.jnt_type[j] == hinge:
+                E, S = ca.SX(axes) @ _rotation(axis, dq), np.concatenate([axis, np.zeros(3)])
+            else:
+                E, S = ca.SX(axes), np.concatenate([np.zeros(3), axis])
+                r = r + ca.SX(axes @ axis) * dq
+            assert model.jnt_dofadr[j] == len(frames)  # one dof per joint, in tree order
+            frames.append(_Frame(frame, E, r, S))
+            frame, origin, axes = len(frames) - 1, -np.asarray(anchor, dtype=float), np.eye(3)
+        place[b] = (frame, origin, axes)
+        if frame >= 0:  # bodies welded to the world do not move
+            f, m = frames[frame], float(model.body_mass[b])
+            com = origin + axes @ model.body_ipos[b]
+            R = axes @ _quat_mat(model.body_iquat[b])
+            f.mass += m
+            f.moment = f.moment + m * com
+            f.inertia = f.inertia + R @ np.diag(model.body_inertia[b]) @ R.T + m * (
+                com @ com * np.eye(3) - np.outer(com, com))
+    return frames
+
+
+def _crba(frames: list[_Frame], nv: int):
+    """The joint-space mass matrix by the composite-rigid-body algorithm. A composite inertia
+    is carried as (mass, first moment, inertia about the origin): moved to the parent frame,
+    its mass stays a number, which keeps sin^2 + cos^2 out of the expressions."""
+    import casadi as ca
+
+    mass = [f.mass for f in frames]
+    moment = [ca.SX(f.moment) for f in frames]
+    inertia = [ca.SX(f.inertia) for f in frames]
+    for k in reversed(range(nv)):
+        p = frames[k].parent
+        if p >= 0:
+            E, r = frames[k].E, frames[k].r
+            h = E @ moment[k]
+            rx, hx = _cross(r), _cross(h)
+            inertia[p] += E @ inertia[k] @ E.T - rx @ hx - hx @ rx - mass[k] * (rx @ rx)
+            moment[p] += h + mass[k] * r
+            mass[p] += mass[k]
+
+    def apply(k, S):  # composite spatial inertia of frame k times the motion S
+        w, v = ca.DM(S[:3]), ca.DM(S[3:])
+        return (inertia[k] @ w + ca.cross(moment[k], v), mass[k] * v - ca.cross(moment[k], w))
+
+    M = ca.SX.zeros(nv, nv)
+    for k in range(nv):
+        n, f = apply(k, frames[k].S)
+        M[k, k] = _dot(frames[k].S, n, f)
+        j = k
+        while frames[j].parent >= 0:  # the force moved to each ancestor's frame
+            E, r = frames[j].E, frames[j].r
+            f = E @ f
+            n = E @ n + ca.cross(r, f)
+            j = frames[j].parent
+            M[k, j] = M[j, k] = _dot(frames[j].S, n, f)
+    return M
+
+
+def _dot(S, n, f):
+    import casadi as ca
+
+    return ca.dot(ca.DM(S[:3]), n) + ca.dot(ca.DM(S[3:]), f)
+
+
+def _potential(frames: list[_Frame], gravity):
+    """Gravitational potential -sum m g . com over the moving bodies (world frame poses)."""
+    import casadi as ca
+
+    R, p = [None] * len(frames), [None] * len(frames)
+    V = 0
+    g = ca.DM(np.asarray(gravity, dtype=float))
+    for k, f in enumerate(frames):
+        if f.parent < 0:
+            R[k], p[k] = f.E, f.r
+        else:
+            R[k], p[k] = R[f.parent] @ f.E, p[f.parent] + R[f.parent] @ f.r
+        if f.mass:
+            V -= ca.dot(g, f.mass * p[k] + R[k] @ ca.DM(f.moment))
+    return V
+
+
+def _coriolis(M, q, qd):
+    """c_i = sum_jk Gamma_ijk qd_j qd_k by the Christoffel symbols of M, collected per
+    monomial qd_j qd_k (j <= k) from one Jacobian of M's entries, so that terms equal in
+    exact arithmetic cancel in the expression (the velocity terms of a cart under a pole)."""
+    import casadi as ca
+
+    n = M.shape[0]
+    index = {(i, j): r for r, (i, j) in enumerate((i, j) for i in range(n) for j in range(i, n))}
+    dM = ca.jacobian(ca.vertcat(*[M[i, j] for (i, j) in index]), q)
+
+    def d(i, j, k):  # dM_ij / dq_k
+        return dM[index[min(i, j), max(i, j)], k]
+
+    c = ca.SX.zeros(n)
+    for i in range(n):
+        for j in range(n):
+            for k in range(j, n):
+                coef = (d(i, j, k) + d(i, k, j) - d(j, k, i) if j < k
+                        else d(i, j, j) - d(j, j, i) / 2)
+                if not coef.is_zero():
+                    c[i] += coef * qd[j] * qd[k]
+    return c
+
+
+def _solve_spd(M, b):
+    """x = M^-1 b for the symbolic mass matrix by M = L' D L (L unit lower triangular),
+    factored from the last dof up as MuJoCo's mj_factorM: no fill-in on a kinematic tree and
+    one division per dof, where a leaf's constant inertia becomes a constant."""
+    import casadi as ca
+
+    n = M.shape[0]
+    A = [[M[i, j] for j in range(n)] for i in range(n)]
+    D = [None] * n
+    for k in reversed(range(n)):
+        D[k] = A[k][k]
+        for i in range(k):
+            A[k][i] = A[k][i] / D[k]  # L[k, i]
+        for i in range(k):
+            for j in range(i + 1):
+                A[i][j] = A[i][j] - A[k][i] * A[k][j] * D[k]
+    y = [b[i] for i in range(n)]
+    for i in reversed(range(n)):  # L' y = b
+        for k in range(i + 1, n):
+            y[i] = y[i] - A[k][i] * y[k]
+    x = [None] * n
+    for i in range(n):  # L x = y / D
+        x[i] = y[i] / D[i]
+        for k in range(i):
+            x[i] = x[i] - A[i][k] * x[k]
+    return ca.vertcat(*x)
 
 
 def dynamics_from_mjcf(model, *, contacts: str = "refuse", name: str = "mjcf_f"):
@@ -226,55 +412,12 @@ def dynamics_from_mjcf(model, *, contacts: str = "refuse", name: str = "mjcf_f")
     nq, nv = model.nq, model.nv
     x, u = ca.SX.sym("state", nq + nv), ca.SX.sym("control", model.nu)
     q, qd = x[:nq], x[nq:]
-    hinge = int(mujoco.mjtJoint.mjJNT_HINGE)
 
-    # kinematics, as mj_kinematics: body frames, each joint rotating or sliding in turn
-    rot = [ca.SX.eye(3)] * model.nbody
-    pos = [ca.SX.zeros(3)] * model.nbody
-    dofs: list[list[int]] = [[] for _ in range(model.nbody)]  # ancestor dofs of each body
-    axis_w, anchor_w = [None] * nv, [None] * nv
-    for b in range(1, model.nbody):
-        p = model.body_parentid[b]
-        R = rot[p] @ ca.DM(_quat_mat(model.body_quat[b]))
-        xpos = pos[p] + rot[p] @ ca.DM(model.body_pos[b])
-        dofs[b] = list(dofs[p])
-        for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
-            i, d = model.jnt_qposadr[j], model.jnt_dofadr[j]
-            axis = model.jnt_axis[j]
-            axis_w[d] = R @ ca.DM(axis)
-            anchor_w[d] = xpos + R @ ca.DM(model.jnt_pos[j])
-            dq = q[i] - model.qpos0[i]
-            if model.jnt_type[j] == hinge:
-                R = R @ _rotation(axis, dq)
-                xpos = anchor_w[d] - R @ ca.DM(model.jnt_pos[j])
-            else:
-                xpos = xpos + axis_w[d] * dq
-            dofs[b].append(d)
-        rot[b], pos[b] = R, xpos
-
-    # mass matrix and Newton-Euler bias from each body's centre-of-mass Jacobians
+    # Lagrange: M(q) qacc + c(q, qd) + dV/dq = tau
+    frames = _joint_frames(model, q)
     gravity = np.zeros(3) if _flag(model, "GRAVITY") else np.asarray(model.opt.gravity)
-    M = ca.SX(np.diag(model.dof_armature))
-    bias = ca.SX.zeros(nv)
-    for b in range(1, model.nbody):
-        if model.body_mass[b] == 0 and not np.any(model.body_inertia[b]):
-            continue
-        R_i = rot[b] @ ca.DM(_quat_mat(model.body_iquat[b]))
-        com = pos[b] + rot[b] @ ca.DM(model.body_ipos[b])
-        Jp, Jr = ca.SX.zeros(3, nv), ca.SX.zeros(3, nv)
-        for d in dofs[b]:
-            if model.jnt_type[model.dof_jntid[d]] == hinge:
-                Jp[:, d] = ca.cross(axis_w[d], com - anchor_w[d])
-                Jr[:, d] = axis_w[d]
-            else:
-                Jp[:, d] = axis_w[d]
-        inertia = R_i @ ca.diag(ca.DM(model.body_inertia[b])) @ R_i.T
-        mass = float(model.body_mass[b])
-        M += mass * (Jp.T @ Jp) + Jr.T @ inertia @ Jr
-        v, w = Jp @ qd, Jr @ qd
-        a_bias, alpha_bias = ca.jtimes(v, q, qd), ca.jtimes(w, q, qd)
-        bias += Jp.T @ (mass * (a_bias - gravity)) + Jr.T @ (
-            inertia @ alpha_bias + ca.cross(w, inertia @ w))
+    M = _crba(frames, nv) + ca.diag(ca.DM(model.dof_armature))
+    bias = _coriolis(M, q, qd) + ca.gradient(_potential(frames, gravity), q)
 
     # passive forces
     tau = ca.SX.zeros(nv)
@@ -310,5 +453,6 @@ def dynamics_from_mjcf(model, *, contacts: str = "refuse", name: str = "mjcf_f")
             qfrc_act[d] = ca.fmin(ca.fmax(qfrc_act[d], lo), hi)
         tau += qfrc_act
 
-    qacc = ca.solve(M, tau - bias)
-    return ca.Function(name, [x, u], [ca.vertcat(qd, qacc)], ["state", "control"], ["state_rate"])
+    qacc = _solve_spd(M, tau - bias)
+    return ca.Function(name, [x, u], [ca.vertcat(qd, qacc)], ["state", "control"], ["state_rate"],
+                       {"cse": True})
