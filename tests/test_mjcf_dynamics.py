@@ -238,3 +238,26 @@ def test_system_derives_its_model_bounds_and_checks():
     _system(contact_only, dynamics=MjcfDynamics(contacts="ignore"))
     with pytest.raises(SystemDefinitionError, match="contacts"):
         MjcfDynamics(contacts="maybe")
+
+
+def test_reacher_plugin_from_the_shortest_path():
+    """examples/reacher: dm_control's reacher.xml with goals, cost and boxes only; the derived
+    model, the wrist limit as a state bound, and goals that put the finger on the target."""
+    from optimal_control.registry import Registry
+
+    path = os.path.join(os.path.dirname(os.path.dirname(__file__)), "examples", "reacher",
+                        "reacher.py")
+    entry = Registry().load_file(path)
+    assert entry.healthy, entry.error
+    s = entry.system
+    assert isinstance(s.dynamics, MjcfDynamics)
+    model = s.model()
+    np.testing.assert_allclose(s.ocp.x_upper[1], model.jnt_range[1, 1])
+    assert np.isinf(s.ocp.x_upper[0])
+    data = mujoco.MjData(model)
+    for goal in s.ocp.goals:
+        data.qpos[:] = goal.target[:2]
+        mujoco.mj_kinematics(model, data)
+        finger = data.body("finger").xpos[:2]
+        np.testing.assert_allclose(finger, 0.15 * np.array([np.cos(np.pi / 4),
+                                                            np.sin(np.pi / 4)]), atol=1e-12)
