@@ -165,6 +165,8 @@ def unsupported_features(model, *, contacts: str = "refuse") -> list[str]:
         if model.actuator_biastype[a] not in biases:
             kind = mujoco.mjtBias(model.actuator_biastype[a]).name[len("mjBIAS_"):].lower()
             out.append(f"{kind} bias of {where}")
+        if model.actuator_ctrlnum[a] != 1 or model.actuator_ctrladr[a] != a:
+            out.append(f"{model.actuator_ctrlnum[a]} controls of {where}")
         for what in ("damping", "armature", "delay"):
             if np.any(getattr(model, f"actuator_{what}")[a] != 0):
                 out.append(f"actuator {what} of {where}")
