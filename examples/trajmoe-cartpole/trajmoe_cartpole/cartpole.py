@@ -114,7 +114,7 @@ def make_system() -> System:
         # success error is the distance to the nearest goal with theta wrapped; the expert label
         # the goal the final knot reaches; 25 knots, 2 RK4 substeps; the validation tolerances
         # (Validation(derivative_rtol=1e-6, openloop_horizon=3.0, openloop_tol=1e-6)).
-        # Measured (trajmoe validate-system, derived model): xdot agrees to 9.9e-16 relative at
+        # Measured (trajmoe validate-system, derived model): xdot agrees to 1.7e-15 relative at
         # 1000 samples; the open loop (CasADi RK4 at 2 ms vs mj_step, RK4 at 2 ms; each
         # sequence stops where the cart reaches the track bound |x| = 2, after 0.5 to 1.3 s of
         # the 3 s) to 8.9e-16. 1e-6 keeps 9 orders of margin, yet every mass off by 1e-6
