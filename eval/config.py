@@ -223,8 +223,8 @@ def parse(raw: dict, source: str) -> ExperimentConfig:
         check_keys(paper, PAPER_KEYS, f"{where}.paper", source)
         authors = row.get("authors_code", {})
         check_keys(authors, AUTHORS_CODE_KEYS, f"{where}.authors_code", source)
-        params = {**defaults.get(kind, {}), **{k: v for k, v in row.items()
-                                               if k not in ("id", "model", "paper", "authors_code")}}
+        own = ("id", "model", "paper", "authors_code")
+        params = {**defaults.get(kind, {}), **{k: v for k, v in row.items() if k not in own}}
         spec = ModelSpec(mid, kind, params, dict(paper), dict(authors))
         if "labels" in params and spec.clustering != "custom":
             raise TrajmoeError(f"{source}: {where}: labels applies to a custom MoE only "

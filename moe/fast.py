@@ -28,7 +28,9 @@ they agree with ``predict`` up to floating-point rounding:
 
 A pendulum MoE query is thus one copy and five NumPy calls (first ``dot``, ``maximum``, logits
 ``dot``, ``argmax``, the chosen expert's ``dot``); a deeper network adds one ``dot`` and one
-``maximum`` (plus a ``multiply`` if not doubled) per extra hidden layer.
+``maximum`` (plus a ``multiply`` if not doubled) per extra hidden layer. A MoE that predicts with
+its blend (``build_predictor(..., blend=T)``, the coupled MoE) runs every expert and sums their
+outputs weighted by ``softmax(logits / T)``.
 
 This state is derived from the fitted networks whenever they are set (``fit``, ``load``,
 unpickling, copying); it is never saved. The preallocated buffers make a closure unsafe to call
@@ -269,8 +271,15 @@ def build_predictor(
                 e_dot, e_right = shallow[argmax()]
                 return e_dot(e_right)
 
-        else:
+        else:  # every expert runs: a call per hidden layer costs little beside that
             exp, temperature = np.exp, float(blend)
+
+            def advance(steps: tuple) -> None:
+                for s_dot, s_right, s_pre, s_a, s_b, s_act, s_single in steps:
+                    s_dot(s_right, s_pre)
+                    if s_single:
+                        multiply(s_pre, slope, out=s_b)
+                    maximum(s_a, s_b, out=s_act)
 
             def forward(p: np.ndarray) -> np.ndarray:
                 xv[...] = p
@@ -278,21 +287,13 @@ def build_predictor(
                 if single:
                     multiply(pre, slope, out=pre_b)
                 maximum(pre_a, pre_b, out=act)
-                for s_dot, s_right, s_pre, s_a, s_b, s_act, s_single in g_steps:
-                    s_dot(s_right, s_pre)
-                    if s_single:
-                        multiply(s_pre, slope, out=s_b)
-                    maximum(s_a, s_b, out=s_act)
+                advance(g_steps)
                 g_dot(g_right, logits)
                 weights = exp((logits - logits.max()) / temperature)
                 weights /= weights.sum()
                 out = None
                 for weight, (e_steps, e_dot, e_right) in zip(weights, experts, strict=True):
-                    for s_dot, s_right, s_pre, s_a, s_b, s_act, s_single in e_steps:
-                        s_dot(s_right, s_pre)
-                        if s_single:
-                            multiply(s_pre, slope, out=s_b)
-                        maximum(s_a, s_b, out=s_act)
+                    advance(e_steps)
                     y = e_dot(e_right) * weight
                     out = y if out is None else out + y
                 return out
