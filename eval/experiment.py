@@ -45,12 +45,11 @@ def check_config(cfg: ExperimentConfig, system: System) -> None:
 
 def custom_labels(spec: ModelSpec, system: System, train, mask: np.ndarray) -> np.ndarray | None:
     """The labels a ``custom`` MoE trains on: ``system.labels`` of the converged training
-    solutions under the row's labeling (``labels``, default the expert labels), renumbered
-    0..k-1 in order; None for the other rows."""
+    solutions under the row's labeling (``labels``, default the expert labels; already
+    renumbered 0..k-1 in order); None for the other rows."""
     if spec.labeling is None:
         return None
-    labels = system.labels(train.Z[mask], spec.labeling)
-    return np.unique(labels, return_inverse=True)[1].astype(np.int64)
+    return system.labels(train.Z[mask], spec.labeling)
 
 
 def build_model(spec: ModelSpec, system: System, seed: int, n_experts: int | None = None):
