@@ -214,10 +214,7 @@ def find_continuous_groups(
         dz[part] = np.linalg.norm(Xz[src[part]] - Xz[dst[part]], axis=1)
     # duplicated parameters with different solutions get a huge ratio (a jump), equal ones 0
     ratio = dz / np.maximum(dist.ravel(), 1e-12)
-    # typical ratio near a sample: the median of its edges, then the lowest such median among
-    # its neighbours, because next to a jump most of a sample's own edges may cross it
-    scale = np.median(ratio.reshape(n, k), axis=1)
-    scale = np.minimum(scale, scale[idx].min(axis=1))
+    scale = _local_scale(ratio.reshape(n, k), idx)
     floor = 1e-12 * max(float(np.median(ratio)), 1e-300)
     rho = ratio / np.maximum(np.minimum(scale[src], scale[dst]), floor)
     log_rho = np.log(np.maximum(rho, 1e-300))
@@ -252,6 +249,20 @@ def find_continuous_groups(
         seconds=time.perf_counter() - t0,
     )
     return labels, report
+
+
+def _local_scale(ratio: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Typical edge ratio near each sample, from its edge ratios ``(n, k)`` and neighbours.
+
+    The median of the sample's edges, then the lowest such median within two hops of it:
+    next to a jump many of a sample's edges cross it and inflate its median, and where two
+    groups interleave over a band (on the vehicle, the two arrival directions near the goal)
+    so do those of all its neighbours; two hops reach samples off the band.
+    """
+    scale = np.median(ratio, axis=1)
+    for _ in range(2):
+        scale = np.minimum(scale, scale[idx].min(axis=1))
+    return scale
 
 
 def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -43,6 +43,11 @@ def nested(P):
     return (r < 0.5).astype(int) + (r < 0.25)
 
 
+def steep(P, height: float = 3.0, steepness: float = 2.0):
+    """A continuous offset rising by ``2 * height`` over a band around x = 0.1."""
+    return height * np.tanh(steepness * (P[:, 0] - 0.1))
+
+
 @pytest.mark.parametrize(
     ("points", "truth", "jump"),
     [
@@ -59,18 +64,31 @@ def nested(P):
 def test_recovers_known_jumps(points, truth, jump):
     P = points()
     true = truth(P)
-    labels, report = find_continuous_groups(P, trajectories(P, jump * true))
+    check_recovered(P, true, trajectories(P, jump * true))
+
+
+def test_small_jump_on_a_steep_slope():
+    """A unit step where the map also rises steeply (slope 8 there, 0 at the edges): the scale of
+    the samples along the step is that of the slope, so the step is seen only against the
+    flatter samples two hops away (missed when the scale came from one hop)."""
+    P = grid()
+    true = step(P)
+    check_recovered(P, true, trajectories(P, 1.0 * true + steep(P, 2.0, 4.0)))
+
+
+def check_recovered(P, true, Z):
+    labels, report = find_continuous_groups(P, Z)
     assert report.n_groups == true.max() + 1, report.summary(labels, true)
     assert adjusted_rand_score(true, labels) >= 0.95, report.summary(labels, true)
     assert report.sizes == np.bincount(labels).tolist()
     assert report.n_jump_edges > 0
 
 
+@pytest.mark.parametrize("steepness", [2.0, 4.0])
 @pytest.mark.parametrize("points", [grid, uniform])
-def test_continuous_map_gives_one_group(points):
+def test_continuous_map_gives_one_group(points, steepness):
     P = points()
-    steep = 3 * np.tanh(2 * P[:, 0])  # continuous, with a steep part
-    labels, report = find_continuous_groups(P, trajectories(P, steep))
+    labels, report = find_continuous_groups(P, trajectories(P, steep(P, 3.0, steepness)))
     assert report.n_groups == 1 and (labels == 0).all()
 
 
