@@ -44,7 +44,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from optimal_control import get_system  # noqa: E402
-from optimal_control.generate import AUTO_COLD_SAMPLES, generate  # noqa: E402
+from optimal_control.generate import generate  # noqa: E402
 from optimal_control.system import rk4  # noqa: E402
 
 
@@ -388,7 +388,7 @@ def main(argv=None):
             res = compare_solvers(system, Ps)
             solver_rows.append((name, len(Ps), res, print_solvers(name, Ps, res)))
             n_full = len(system.parameters("train"))
-            cf = args.cold_fraction or min(1.0, AUTO_COLD_SAMPLES / n_full)
+            cf = args.cold_fraction or min(1.0, system.sampling.cold_samples / n_full)
             n_ours = min(args.n_ours, n_full)
             # compile the codegen library outside the timed runs (it is cached per machine)
             from optimal_control.ocp import compile_library

@@ -284,7 +284,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
     _stage("figures and Rerun log", quiet)
     from eval import figures
 
-    files = figures.system_figures(cfg, system, train, models, out)
+    files = figures.system_figures(cfg, system, train, models, out, val=val)
     files["success"] = str(figures.success_bars(rows, out / "success.png",
                                                 title=f"{system.name}: rollout success"))
     files["final_errors"] = str(figures.final_state_errors(

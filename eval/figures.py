@@ -99,14 +99,83 @@ def found_groups(P: np.ndarray, groups: np.ndarray, path: Path, *, xlabel: str, 
     return _save(fig, path)
 
 
-def system_figures(cfg, system, train, models: dict, out: Path) -> dict[str, str]:
+def obstacle_circles(system) -> list[tuple[float, float, float]]:
+    """(x, y, radius) of the system's cylinder and sphere obstacle geoms, seen from above."""
+    import mujoco
+
+    model = system.model()
+    out = []
+    for name in system.obstacle_geoms:
+        g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+        if int(model.geom_type[g]) in (int(mujoco.mjtGeom.mjGEOM_CYLINDER),
+                                       int(mujoco.mjtGeom.mjGEOM_SPHERE)):
+            x, y, _ = model.geom_xpos[g] if model.geom_bodyid[g] else model.geom_pos[g]
+            out.append((float(x), float(y), float(model.geom_size[g, 0])))
+    return out
+
+
+def paths_through_obstacles(paths: np.ndarray, circles, samples: int = 8) -> np.ndarray:
+    """(n,) whether each planar path (n, knots, 2), linear between knots, enters a circle."""
+    s = np.linspace(0.0, 1.0, samples, endpoint=False)
+    dense = paths[:, :-1, None] + s[None, None, :, None] * np.diff(paths, axis=1)[:, :, None]
+    dense = np.concatenate([dense.reshape(len(paths), -1, 2), paths[:, -1:]], axis=1)
+    hit = np.zeros(len(paths), dtype=bool)
+    for x, y, r in circles:
+        hit |= (np.hypot(dense[..., 0] - x, dense[..., 1] - y) < r).any(axis=1)
+    return hit
+
+
+def predicted_paths(paths: dict[str, np.ndarray], circles, path: Path, *, xlabel: str,
+                    ylabel: str) -> Path:
+    """Predicted paths seen from above, one panel per model, with the obstacles; paths that
+    cut through an obstacle are red and counted in the title."""
+    fig, axs = plt.subplots(1, len(paths), figsize=(4.5 * len(paths), 5), squeeze=False)
+    for ax, (name, xy) in zip(axs[0], paths.items(), strict=True):
+        cut = paths_through_obstacles(xy, circles)
+        for p, bad in zip(xy, cut, strict=True):
+            ax.plot(p[:, 0], p[:, 1], color="tab:red" if bad else "tab:blue",
+                    lw=1.2 if bad else 0.6, alpha=0.9 if bad else 0.4, zorder=3 if bad else 2)
+        for x, y, r in circles:
+            ax.add_patch(plt.Circle((x, y), r, color="0.3", zorder=4))
+        ax.set_aspect("equal")
+        ax.set_title(f"{name}: {int(cut.sum())} of {len(xy)} cut through an obstacle")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+    return _save(fig, path)
+
+
+def predicted_classes(P: np.ndarray, classes: dict[str, np.ndarray], path: Path, *,
+                      xlabel: str, ylabel: str, class_name=None) -> Path:
+    """Initial states coloured by the expert class a model's gate picks (or the true class),
+    one panel per model."""
+    fig, axs = plt.subplots(1, len(classes), figsize=(4.8 * len(classes), 4.2), squeeze=False)
+    values = np.unique(np.concatenate(list(classes.values())))
+    colours = {v: plt.get_cmap("tab10")(i % 10) for i, v in enumerate(values)}
+    for ax, (name, c) in zip(axs[0], classes.items(), strict=True):
+        for v in values:
+            m = c == v
+            if m.any():
+                label = class_name(int(v)) if class_name is not None else str(int(v))
+                ax.scatter(P[m, 0], P[m, 1], s=5, color=colours[v], label=f"{label} ({m.sum()})")
+        ax.set_title(name)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.legend(fontsize=7, markerscale=2, loc="best")
+    return _save(fig, path)
+
+
+def system_figures(cfg, system, train, models: dict, out: Path, val=None) -> dict[str, str]:
     """The figures ``system.figures`` asks for (none when it is None), over its parameter plane
     (the other parameters at the middle of the sampling box):
 
     - ``fig1_theta_f.png``: the predicted final value of state ``final_state`` (divided by
       ``final_scale``) of the config's first SNN row and first custom MoE row (paper Fig. 1b/d);
     - ``fig1c_clusters.png``: the training states coloured by the system's expert labels and by
-      each MoE row's own labels, one panel per distinct labeling (paper Fig. 1c).
+      each MoE row's own labels, one panel per distinct labeling (paper Fig. 1c);
+    - with ``paths`` and the validation set ``val``: ``fig_paths.png``, the paths the first SNN
+      and first custom MoE predict from 300 validation states, seen from above with the
+      obstacles, and ``fig_predicted_class.png``, the validation states coloured by their true
+      expert class and by the class the first custom MoE's gate picks.
     """
     spec = system.figures
     if spec is None:
@@ -139,10 +208,37 @@ def system_figures(cfg, system, train, models: dict, out: Path) -> dict[str, str
     files["clusters"] = str(clustered_samples(
         train.P[train.converged][:, [i, j]], labelings, out / "fig1c_clusters.png",
         xlabel=xlabel, ylabel=ylabel))
+    if spec.paths is not None and val is not None:
+        files.update(_path_figures(cfg, system, train, val, models, out, xlabel, ylabel))
     auto = next((m.id for m in cfg.models if m.clustering == "auto" and m.id in models), None)
     if auto is not None:
         files["auto_groups"] = str(found_groups(
             train.P[train.converged], models[auto].labels_, out / "fig1c_auto_groups.png",
             xlabel=xlabel, ylabel=ylabel, axes=(i, j), reference=train.labels[train.converged],
             reference_title="expert labels"))
+    return files
+
+
+def _path_figures(cfg, system, train, val, models: dict, out: Path, xlabel: str, ylabel: str):
+    spec = system.figures
+    first_snn = next((m.id for m in cfg.models if m.model == "snn"), None)
+    first_custom = next((m.id for m in cfg.models if m.clustering == "custom"), None)
+    shown = np.random.default_rng(cfg.seed).permutation(len(val))[:300]
+    a, b = spec.paths
+    paths = {"exact": system.unpack(val.Z[shown])[0][..., [a, b]]}
+    for mid in (first_snn, first_custom):
+        if mid in models:
+            paths[mid] = system.unpack(models[mid].predict(val.P[shown]))[0][..., [a, b]]
+    names = system.state_names
+    files = {"paths": str(predicted_paths(paths, obstacle_circles(system), out / "fig_paths.png",
+                                          xlabel=names[a], ylabel=names[b]))}
+    classes = {"exact solution's class": system.classes(val.Z)}
+    model = models.get(first_custom)
+    trained = np.unique(system.classes(train.Z[train.converged]))  # expert k: the k-th class
+    if model is not None and model.n_experts_ == len(trained):
+        classes[f"{first_custom}: the gate's pick"] = trained[model.predict_expert(val.P)]
+    i, j = spec.plane
+    files["predicted_class"] = str(predicted_classes(
+        val.P[:, [i, j]], classes, out / "fig_predicted_class.png", xlabel=xlabel,
+        ylabel=ylabel, class_name=spec.class_name))
     return files

@@ -27,7 +27,6 @@ from optimal_control.errors import TrajmoeError
 from optimal_control.ocp import COLD_OPTIONS, WARM_OPTIONS
 
 WORK = ".work"
-AUTO_COLD_SAMPLES = 10_000
 DEFAULT_PER_CLASS = 2  # candidates per expert class in the fill and sweeps of large sets
 STATE_KEYS = ("z", "lam_x", "lam_g", "cost", "goal", "start", "converged", "source_sweep",
               "source_neighbour", "changed", "n_warm", "warm_iterations", "warm_failed",
@@ -77,11 +76,12 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     """Generate (or resume, or find complete) the dataset of system ``spec`` into ``out``.
 
     ``cold_fraction``: share of the samples solved from every cold start (default: all when
-    n <= 10,000, else a seeded subset of 10,000); the others are first solved warm from their
+    n <= ``system.sampling.cold_samples`` (10,000 unless the system says), else a seeded subset
+    of that many); the others are first solved warm from their
     ``fill_neighbours`` nearest cold-solved samples (all cold starts when none converges), then
     everything is swept. ``per_class``: in the fill and the sweeps, try at most this many of the
-    candidate neighbours of each expert class, nearest first (0: all; default 2 when only a
-    subset is solved cold, else 0).
+    candidate neighbours of each expert class, nearest first (0: all; default
+    ``system.sampling.per_class`` or 2 when only a subset is solved cold, else 0).
 
     Returns the loaded Dataset. Raises TrajmoeError for user errors (unknown system, bad
     arguments, a directory that holds something else).
@@ -107,12 +107,12 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     n = len(P)
     shard_size = int(shard_size or default_shard_size(n))
     if cold_fraction is None:
-        cold_fraction = min(1.0, AUTO_COLD_SAMPLES / n)
+        cold_fraction = min(1.0, system.sampling.cold_samples / n)
     if not 0.0 < cold_fraction <= 1.0:
         raise TrajmoeError(f"--cold-fraction must be in (0, 1], got {cold_fraction}")
     partial = cold_fraction < 1.0
     if per_class is None:
-        per_class = DEFAULT_PER_CLASS if partial else 0
+        per_class = (system.sampling.per_class or DEFAULT_PER_CLASS) if partial else 0
     n_shards = math.ceil(n / shard_size)
     config = {
         "system": system.name, "system_spec": spec, "settings_hash": system.settings_hash(),

@@ -9,6 +9,7 @@ pushes). Neither solver object is picklable: build a ``Transcription`` inside ea
     min  time_weight * tf + sum_k dt * u_k' R u_k,      dt = tf / (N - 1)
     s.t. x_0 = x0,  x_{k+1} = RK4^substeps(x_k, u_k, dt),  x_N[i] = target[i] (target[i] not None)
          u_lower <= u_k <= u_upper,  x_lower <= x_k <= x_upper,  tf in tf_bounds
+         h(x) >= 0 at every knot and RK4 substep state (the OCP's ``path_constraints``, if any)
 """
 
 from __future__ import annotations
@@ -95,14 +96,23 @@ class Transcription:
 
         g = [X[:, 0] - p[:nx]]
         J = o.time_weight * tf
+        path_fn = system.path_function()
+        path = []
         for k in range(N - 1):
             x, u = X[:, k], U[:, k]
-            x = rk4(f, x, u, h, o.substeps)
+            for _ in range(o.substeps):
+                if path_fn is not None:
+                    path.append(path_fn(x))
+                x = rk4(f, x, u, h)
             g.append(x - X[:, k + 1])
             J = J + dt * ca.mtimes([u.T, R, u])
         g.append(X[:, N - 1] - p[nx:])
-        self.ng = (N + 1) * nx
-        nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
+        if path_fn is not None:
+            path.append(path_fn(X[:, N - 1]))
+        n_eq = (N + 1) * nx
+        g = ca.vertcat(*g, *path)
+        self.ng = g.shape[0]
+        nlp = {"x": w, "p": p, "f": J, "g": g}
 
         lbx = np.concatenate([np.tile(o.x_lower, N), np.tile(o.u_lower, N - 1), [o.tf_bounds[0]]])
         ubx = np.concatenate([np.tile(o.x_upper, N), np.tile(o.u_upper, N - 1), [o.tf_bounds[1]]])
@@ -114,8 +124,9 @@ class Transcription:
             free = np.array([v is None for v in goal.target])
             lb = np.zeros(self.ng)
             ub = np.zeros(self.ng)
-            lb[-nx:] = np.where(free, -np.inf, 0.0)
-            ub[-nx:] = np.where(free, np.inf, 0.0)
+            lb[n_eq - nx:n_eq] = np.where(free, -np.inf, 0.0)
+            ub[n_eq - nx:n_eq] = np.where(free, np.inf, 0.0)
+            ub[n_eq:] = np.inf  # the path constraints h >= 0
             self.goal_targets.append(t)
             self.goal_lbg.append(lb)
             self.goal_ubg.append(ub)

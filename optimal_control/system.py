@@ -56,6 +56,8 @@ class OCP:
     Default (None): ``straight_line_guess`` (one per goal); ``cold_start`` calls either.
     ``ipopt_options`` are merged into both solvers' options (cold and warm starts), e.g.
     ``{"ipopt.max_iter": 3000}``.
+    ``path_constraints(x) -> h`` (CasADi, x a state): ``h >= 0`` holds at every knot and every
+    RK4 substep state, e.g. clearances from obstacles; None: no path constraints.
     """
 
     tf_bounds: tuple[float, float]
@@ -71,6 +73,7 @@ class OCP:
     guesses: tuple[str, ...] = ("default",)
     time_weight: float = 1.0
     ipopt_options: Mapping[str, Any] = field(default_factory=dict, hash=False)
+    path_constraints: Callable[[Any], Any] | None = None
 
     def cold_start(self, x0, goal: Goal, guess: str, n_knots: int):
         """The initial guess ``guess`` toward ``goal``: ``initial_guess``, or by default
@@ -121,6 +124,12 @@ class Sampling:
     The training set is the grid ``grid_steps`` over [lower, upper] (both ends included) when
     given, else ``train_n`` seeded uniform samples; the validation set is ``validation_n`` seeded
     uniform samples in the same box. Row i depends only on (seed, split, i).
+
+    ``cold_samples``: the dataset generator solves sets up to this size from every cold start;
+    of a larger set, a seeded subset of this size (the rest is filled warm from it, then swept).
+    A system with many cold starts per sample may lower it (the audit checks the result).
+    ``per_class``: in that fill and the sweeps, how many candidate neighbours of each expert
+    class a sample is re-solved from (None: the generator's default, 2).
     """
 
     lower: tuple[float, ...]
@@ -128,6 +137,8 @@ class Sampling:
     train_n: int = 1000
     validation_n: int = 1000
     grid_steps: tuple[float, ...] | None = None
+    cold_samples: int = 10_000
+    per_class: int | None = None
 
     def grid(self) -> Array:
         axes = [
@@ -233,6 +244,9 @@ class ReportFigures:
     final_state: int | None = None  # state whose predicted FINAL value is mapped over the plane
     final_scale: float = 1.0  # value shown = value / final_scale
     final_label: str = ""  # colour-bar label
+    # two position states: the predicted paths seen from above, with the obstacle geoms
+    paths: tuple[int, int] | None = None
+    class_name: Callable[[int], str] | None = field(default=None, hash=False)  # expert class
 
 
 @dataclass(frozen=True)
@@ -268,7 +282,10 @@ class System:
 
     Optional parts the system owns: ``labelings`` (extra named labelings, Z -> ints; see
     ``labels``), ``rl_task`` (``RLTask``), ``figures`` (``ReportFigures``), ``tracking``
-    (``TrackingSettings``), ``description`` (one line for ``trajmoe systems``).
+    (``TrackingSettings``), ``description`` (one line for ``trajmoe systems``), and
+    ``obstacle_geoms``: MJCF geoms the simulated system must never touch. MuJoCo's collision
+    detection checks them at every physics step of a rollout; a contact ends it as a failure
+    (reason ``collision``). Every geom pair that can collide must involve one of them.
     """
 
     name: str
@@ -291,6 +308,7 @@ class System:
     figures: ReportFigures | None = None
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     description: str = ""
+    obstacle_geoms: tuple[str, ...] = ()
     _cache: dict = field(default_factory=dict, repr=False, compare=False, hash=False)
 
     def __post_init__(self):
@@ -376,6 +394,17 @@ class System:
             fname = re.sub(r"_+", "_", re.sub(r"\W", "_", self.name)).strip("_")
             self._cache["f"] = ca.Function(f"{fname}_f", [x, u], [xdot])
         return self._cache["f"]
+
+    def path_function(self):
+        """The OCP's path constraints as a CasADi Function h(x) (>= 0), or None (cached)."""
+        if self.ocp.path_constraints is None:
+            return None
+        if "h" not in self._cache:
+            import casadi as ca
+
+            x = ca.SX.sym("state", self.nx)
+            self._cache["h"] = ca.Function("h", [x], [ca.vertcat(self.ocp.path_constraints(x))])
+        return self._cache["h"]
 
     def xdot(self, x: Array, u: Array) -> Array:
         """Numeric planning-model derivative for a batch (n, nx), (n, nu) -> (n, nx)."""
@@ -546,7 +575,8 @@ class System:
         - ``ocp``: ``settings()`` (the OCP numbers and the sampling box; this alone was the
           settings hash of datasets written before the parts were recorded);
         - ``dynamics``: the planning model, CasADi's exact serialisation of f(x, u);
-        - ``mjcf``: the compiled MuJoCo model (``model_fingerprint``).
+        - ``mjcf``: the compiled MuJoCo model (``model_fingerprint``);
+        - ``path``: the OCP's path constraints, when it has them.
         """
         if "parts" not in self._cache:
             import casadi as ca
@@ -558,6 +588,8 @@ class System:
                 "dynamics": _digest(f.serialize().encode()),
                 "mjcf": model_fingerprint(self.model()),
             }
+            if self.path_function() is not None:  # absent without: older hashes stay valid
+                self._cache["parts"]["path"] = _digest(self.path_function().serialize().encode())
         return dict(self._cache["parts"])
 
     def settings_hash(self) -> str:
@@ -676,6 +708,36 @@ def _check_derived_dynamics(s: System, fail) -> None:
         s.ocp, x_lower=tuple(x_lo.tolist()), x_upper=tuple(x_hi.tolist())))
 
 
+def obstacle_geom_ids(s: System, model) -> np.ndarray:
+    """The ids of ``s.obstacle_geoms`` in ``model``."""
+    import mujoco
+
+    return np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g)
+                     for g in s.obstacle_geoms], dtype=np.int64)
+
+
+def _check_obstacles(s: System, fail) -> None:
+    """The obstacle geoms exist, and every geom pair that can collide involves one (so that
+    any contact MuJoCo reports is a contact with an obstacle)."""
+    model = s.model()
+    ids = obstacle_geom_ids(s, model)
+    if np.any(ids < 0):
+        missing = [g for g, i in zip(s.obstacle_geoms, ids, strict=True) if i < 0]
+        fail("obstacle_geoms", f"names geoms the MJCF does not have: {', '.join(missing)}")
+    ct = model.geom_contype.astype(np.int64)
+    ca = model.geom_conaffinity.astype(np.int64)
+    can = ((ct[:, None] & ca[None, :]) | (ca[:, None] & ct[None, :])) != 0
+    can &= model.geom_bodyid[:, None] != model.geom_bodyid[None, :]
+    can[ids, :] = can[:, ids] = False
+    if model.npair:
+        fail("obstacle_geoms", "cannot be checked with explicit <contact><pair> elements")
+    if np.any(can):
+        a, b = np.argwhere(can)[0]
+        fail("obstacle_geoms", f"geoms {int(a)} and {int(b)} can collide but neither is an "
+                               "obstacle: contacts would be ambiguous (set their contype/"
+                               "conaffinity to 0)")
+
+
 def _check_system(s: System) -> None:
     """Validate the fields of a System; raise SystemDefinitionError naming the field."""
 
@@ -762,6 +824,11 @@ def _check_system(s: System) -> None:
 
     if isinstance(s.dynamics, MjcfDynamics):
         _check_derived_dynamics(s, fail)
+    if s.obstacle_geoms:
+        object.__setattr__(s, "obstacle_geoms", tuple(s.obstacle_geoms))
+        _check_obstacles(s, fail)
+    if o.path_constraints is not None and not callable(o.path_constraints):
+        fail("ocp.path_constraints", "must be callable h(x) or None")
 
     sm = s.sampling
     if len(sm.lower) != nx or len(sm.upper) != nx:

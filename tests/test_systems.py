@@ -12,7 +12,7 @@ from optimal_control.registry import get_system
 from tracking.dmc import environment
 from tracking.physics_check import validate_system
 
-BUILTINS = ["pendulum", "vehicle"]
+BUILTINS = ["pendulum", "vehicle", "quadrotor"]
 #: a plugin that states only the required fields (tests/minimal_system.py)
 MINIMAL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "minimal_system.py")
 

@@ -10,6 +10,9 @@
   ``‖s‖ < goal_radius (0.1)``: +1 and the episode terminates; else ``‖s‖ < 1``: 1 − ‖s‖; else
   −(Σ Q s² + Σ R a² + 1)·dt, Q and R from the system's ``rl_task`` (``RLTask``; 0.1 everywhere
   for a system without one).
+- A system with ``obstacle_geoms`` is stepped one physics step at a time: a contact ends the
+  episode (terminated) with the reward ``failure_reward`` (as a non-finite state does), and
+  ``info["collision"]`` says so.
 - Episodes are truncated after ``max_steps`` (100) steps. Initial states are uniform in the
   selected region (a named one of ``rl_task.regions``, "full" = the sampling box, or explicit
   bounds), from the ``reset`` seed.
@@ -152,6 +155,11 @@ class TaskSpec:
         r = np.where(reached, 1.0, np.where(d < self.shaping_radius, 1.0 - d, cost))
         return r, reached
 
+    @property
+    def failure_reward(self) -> float:
+        """The reward of a step that ends in a collision or a non-finite state."""
+        return -1e3 * self.control_dt
+
     def clip(self, u: np.ndarray) -> np.ndarray:
         o = self.system.ocp
         return np.clip(np.asarray(u, float), o.u_lower, o.u_upper)
@@ -216,22 +224,31 @@ class SystemEnv(gym.Env):
     def step(self, action):
         u = self.task.clip(action)
         self.data.ctrl[:] = self.system.mujoco.ctrl(self._x, u)
-        mujoco.mj_step(self.model, self.data, nstep=self.task.n_sub)
+        collided = False
+        if self.system.obstacle_geoms:  # contacts are checked at every physics step
+            for _ in range(self.task.n_sub):
+                mujoco.mj_step(self.model, self.data)
+                if self.data.ncon > 0:
+                    collided = True
+                    break
+        else:
+            mujoco.mj_step(self.model, self.data, nstep=self.task.n_sub)
         x = self.state
         self._t += 1
         finite = bool(np.isfinite(x).all())
-        if finite:
+        if finite and not collided:
             r, reached = self.task.reward(x, u)
             reward, terminated = float(r), bool(reached)
-        else:  # cannot happen in a sane model; end the episode with the worst step cost
+        else:  # a collision (or a non-finite state): the episode ends with the worst step cost
             x = np.nan_to_num(x, nan=0.0, posinf=1e6, neginf=-1e6)
-            reward, terminated = -1e3 * self.task.control_dt, True
+            reward, terminated = self.task.failure_reward, True
         truncated = not terminated and self._t >= self.task.max_steps
         self._x = x
         d = float(np.linalg.norm(self.task.error(x)))
-        info = {"state": x.copy(), "distance": d}
+        info = {"state": x.copy(), "distance": d, "collision": collided}
         if terminated or truncated:
-            info["is_success"] = bool(finite and self.system.succeeded(x[None])[1][0])
+            info["is_success"] = bool(finite and not collided
+                                      and self.system.succeeded(x[None])[1][0])
         return self.task.observe(x), reward, terminated, truncated, info
 
 

@@ -293,8 +293,8 @@ class Tracker:
 
         Step for step what ``tracking.gym_env.SystemEnv`` computes from the same model: at
         each period the task's clipped control is held for ``task.n_sub`` physics steps; an
-        episode ends in the goal radius (``reached``), at a non-finite state or after
-        ``task.max_steps`` periods. Success is ``system.succeeded`` on the final state;
+        episode ends in the goal radius (``reached``), at a non-finite state, at a collision with
+        an obstacle (``task.failure_reward``) or after ``task.max_steps`` periods. Success is ``system.succeeded`` on the final state;
         ``returns`` sums the task's rewards. ``progress(k)`` is called once at the end.
         """
         s = self.system
@@ -312,7 +312,7 @@ class Tracker:
             if j > 0:  # the reward of the step that led to x
                 nan = ~np.isfinite(x).all(axis=1)
                 r, hit = task.reward(np.where(nan[:, None], 0.0, x), u_prev[ids])
-                returns[ids] += np.where(nan, -1e3 * task.control_dt, r)
+                returns[ids] += np.where(nan, task.failure_reward, r)
                 reached[ids] = hit & ~nan
                 bad[ids] = nan
                 go = ~(hit | nan)
@@ -326,9 +326,12 @@ class Tracker:
         finite = np.isfinite(final).all(axis=1)
         err, ok = s.succeeded(np.where(finite[:, None], final, 0.0)) if n else (
             np.zeros(0), np.zeros(0, bool))
-        ok = ok & finite
-        reason = np.where(ok, "ok", np.where(finite, "missed", "nan")).astype(str)
+        returns[loop.collision] += task.failure_reward
+        ok = ok & finite & ~loop.collision
+        reason = np.where(ok, "ok", np.where(finite, "missed", "nan")).astype(object)
         reason[loop.engine_error] = "diverged"
+        reason[loop.collision] = "collision"
+        reason = reason.astype(str)
         if progress is not None:
             progress(n)
         return RolloutResults(
@@ -415,8 +418,10 @@ class Tracker:
         loop = closed_loop(self.model, s, x0[ids_all], ur[ids_all, 0], control,
                            max_periods=J, nstep=self.physics_per_control, workers=workers)
         final[ids_all], steps[ids_all] = last[ids_all], loop.steps
+        final[ids_all[loop.collision]] = loop.final[loop.collision]
         final[ids_all[loop.engine_error]] = np.nan
         reason[ids_all[loop.engine_error]] = "diverged"
+        reason[ids_all[loop.collision]] = "collision"
 
         err, ok = s.succeeded(np.where(np.isfinite(final), final, 0.0)) if n else (
             np.zeros(0), np.zeros(0, bool))
@@ -446,11 +451,12 @@ class Tracker:
 class LoopOutcome:
     """Per simulation of ``closed_loop``: ``final`` (n, nx) the OCP state read at the period
     it stopped (NaN after an engine error), ``steps`` (n,) control periods stepped,
-    ``engine_error`` (n,) bool."""
+    ``engine_error`` (n,) bool, ``collision`` (n,) bool: touched an obstacle."""
 
     final: np.ndarray
     steps: np.ndarray
     engine_error: np.ndarray
+    collision: np.ndarray
 
 
 def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, *,
@@ -464,6 +470,10 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
     (``ids`` the simulations' indices, ``warned`` those with a new MuJoCo warning) returns
     ``(u, go)``: the mask of ``ids`` that step on and their controls u (go.sum(), nu); the
     others stop at period j. Every simulation stops after period ``max_periods``.
+
+    A system with ``obstacle_geoms`` is stepped by ``Batch.rollout``, which reports the contact
+    count after every physics step: a simulation that touches an obstacle stops there
+    (``collision``; every possible contact involves an obstacle, as the System checks).
     """
     import mujoco
     import mujoco.batch
@@ -473,8 +483,9 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
     final = np.full((n, system.nx), np.nan)
     steps = np.zeros(n, dtype=np.int64)
     engine = np.zeros(n, dtype=bool)
+    collision = np.zeros(n, dtype=bool)
     if n == 0:
-        return LoopOutcome(final, steps, engine)
+        return LoopOutcome(final, steps, engine, collision)
     batch = mujoco.batch.Batch(model, n, nthread=workers)
     qpos_b, qvel_b, ctrl_b = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
     qp0, qv0 = mp.to_mujoco(x0, u0)
@@ -502,13 +513,23 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
             ids = ids[go]
             ctrl_b[ids] = mp.ctrl(x[go], u)
             try:
-                batch.step(ids, nstep=nstep)
+                if system.obstacle_geoms:
+                    touched = batch.rollout(nstep, ids=ids, record=("ncon",))["ncon"].max(axis=1)
+                else:
+                    batch.step(ids, nstep=nstep)
             except mujoco.batch.SimulationError as exc:  # an engine error: those stop
                 bad = np.isin(ids, exc.ids)
                 engine[ids[bad]] = True
                 steps[ids[bad]] = j
                 running[ids[bad]] = False
-    return LoopOutcome(final, steps, engine)
+                continue
+            if system.obstacle_geoms and np.any(touched > 0):
+                hit = ids[touched > 0]
+                collision[hit] = True
+                final[hit] = mp.from_mujoco(qpos_b[hit], qvel_b[hit])
+                steps[hit] = j + 1
+                running[hit] = False
+    return LoopOutcome(final, steps, engine, collision)
 
 
 def _fast_model(model):
