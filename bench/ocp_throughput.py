@@ -98,6 +98,10 @@ class FatropTranscription:
     def __init__(self, system, jit: bool = False):
         import casadi as ca
 
+        if system.ocp.path_constraints is not None:
+            raise SystemExit(f"{system.name}: FATROP's transcription here has no path "
+                             "constraints; benchmark a system without them")
+
         from optimal_control.ocp import _jit_options
 
         o = system.ocp

@@ -104,18 +104,21 @@ def obstacle_circles(system) -> list[tuple[float, float, float]]:
     import mujoco
 
     model = system.model()
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)  # obstacles on bodies: where the default pose puts them
     out = []
     for name in system.obstacle_geoms:
         g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
         if int(model.geom_type[g]) in (int(mujoco.mjtGeom.mjGEOM_CYLINDER),
                                        int(mujoco.mjtGeom.mjGEOM_SPHERE)):
-            x, y, _ = model.geom_xpos[g] if model.geom_bodyid[g] else model.geom_pos[g]
+            x, y, _ = data.geom_xpos[g]
             out.append((float(x), float(y), float(model.geom_size[g, 0])))
     return out
 
 
 def paths_through_obstacles(paths: np.ndarray, circles, samples: int = 8) -> np.ndarray:
-    """(n,) whether each planar path (n, knots, 2), linear between knots, enters a circle."""
+    """(n,) whether each planar path (n, knots, 2), linear between knots, enters a circle (the
+    obstacle itself: a path outside it may still bring the vehicle's body into contact)."""
     s = np.linspace(0.0, 1.0, samples, endpoint=False)
     dense = paths[:, :-1, None] + s[None, None, :, None] * np.diff(paths, axis=1)[:, :, None]
     dense = np.concatenate([dense.reshape(len(paths), -1, 2), paths[:, -1:]], axis=1)
@@ -222,8 +225,9 @@ def system_figures(cfg, system, train, models: dict, out: Path, val=None) -> dic
 def _path_figures(cfg, system, train, val, models: dict, out: Path, xlabel: str, ylabel: str):
     spec = system.figures
     first_snn = next((m.id for m in cfg.models if m.model == "snn"), None)
-    first_custom = next((m.id for m in cfg.models if m.clustering == "custom"), None)
-    shown = np.random.default_rng(cfg.seed).permutation(len(val))[:300]
+    first_custom = next((m.id for m in cfg.models if m.labeling == "expert"), None)
+    solved = np.flatnonzero(val.converged)
+    shown = solved[np.random.default_rng(cfg.seed).permutation(len(solved))[:300]]
     a, b = spec.paths
     paths = {"exact": system.unpack(val.Z[shown])[0][..., [a, b]]}
     for mid in (first_snn, first_custom):
@@ -232,13 +236,13 @@ def _path_figures(cfg, system, train, val, models: dict, out: Path, xlabel: str,
     names = system.state_names
     files = {"paths": str(predicted_paths(paths, obstacle_circles(system), out / "fig_paths.png",
                                           xlabel=names[a], ylabel=names[b]))}
-    classes = {"exact solution's class": system.classes(val.Z)}
+    classes = {"exact solution's class": system.classes(val.Z[solved])}
     model = models.get(first_custom)
     trained = np.unique(system.classes(train.Z[train.converged]))  # expert k: the k-th class
     if model is not None and model.n_experts_ == len(trained):
-        classes[f"{first_custom}: the gate's pick"] = trained[model.predict_expert(val.P)]
+        classes[f"{first_custom}: the gate's pick"] = trained[model.predict_expert(val.P[solved])]
     i, j = spec.plane
     files["predicted_class"] = str(predicted_classes(
-        val.P[:, [i, j]], classes, out / "fig_predicted_class.png", xlabel=xlabel,
+        val.P[solved][:, [i, j]], classes, out / "fig_predicted_class.png", xlabel=xlabel,
         ylabel=ylabel, class_name=spec.class_name))
     return files

@@ -112,7 +112,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         raise TrajmoeError(f"--cold-fraction must be in (0, 1], got {cold_fraction}")
     partial = cold_fraction < 1.0
     if per_class is None:
-        per_class = (system.sampling.per_class or DEFAULT_PER_CLASS) if partial else 0
+        per_class = 0 if not partial else (
+            DEFAULT_PER_CLASS if system.sampling.per_class is None else system.sampling.per_class)
     n_shards = math.ceil(n / shard_size)
     config = {
         "system": system.name, "system_spec": spec, "settings_hash": system.settings_hash(),

@@ -708,7 +708,7 @@ def _check_derived_dynamics(s: System, fail) -> None:
         s.ocp, x_lower=tuple(x_lo.tolist()), x_upper=tuple(x_hi.tolist())))
 
 
-def obstacle_geom_ids(s: System, model) -> np.ndarray:
+def _obstacle_geom_ids(s: System, model) -> np.ndarray:
     """The ids of ``s.obstacle_geoms`` in ``model``."""
     import mujoco
 
@@ -720,7 +720,7 @@ def _check_obstacles(s: System, fail) -> None:
     """The obstacle geoms exist, and every geom pair that can collide involves one (so that
     any contact MuJoCo reports is a contact with an obstacle)."""
     model = s.model()
-    ids = obstacle_geom_ids(s, model)
+    ids = _obstacle_geom_ids(s, model)
     if np.any(ids < 0):
         missing = [g for g, i in zip(s.obstacle_geoms, ids, strict=True) if i < 0]
         fail("obstacle_geoms", f"names geoms the MJCF does not have: {', '.join(missing)}")
@@ -835,6 +835,10 @@ def _check_system(s: System) -> None:
         fail("sampling.lower", f"sampling box must have {nx} entries per bound (the initial state)")
     if any(a > b for a, b in zip(sm.lower, sm.upper, strict=True)):
         fail("sampling.lower", "must not exceed sampling.upper")
+    if not (isinstance(sm.cold_samples, int) and sm.cold_samples >= 1):
+        fail("sampling.cold_samples", f"must be an int >= 1, got {sm.cold_samples!r}")
+    if sm.per_class is not None and not (isinstance(sm.per_class, int) and sm.per_class >= 0):
+        fail("sampling.per_class", f"must be None or an int >= 0, got {sm.per_class!r}")
     if sm.grid_steps is not None and (
         len(sm.grid_steps) != nx or any(st <= 0 for st in sm.grid_steps)
     ):

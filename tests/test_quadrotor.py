@@ -44,7 +44,8 @@ def test_labels_of_hand_made_paths_passing_each_side(system):
     Z = system.pack(X, np.zeros((system.n_knots - 1, 4)), 3.0)
     assert quad.class_name(quad.expert_labels(system, Z[None])[0]) == "RRR"
     X[:, 0] = -X[:, 0]
-    assert quad.class_name(quad.expert_labels(system, system.pack(X, np.zeros((24, 4)), 3.0)[None])[0]) == "LLL"
+    Z = system.pack(X, np.zeros((system.n_knots - 1, 4)), 3.0)
+    assert quad.class_name(quad.expert_labels(system, Z[None])[0]) == "LLL"
 
 
 def test_obstacles_come_from_the_mjcf(system):
@@ -113,3 +114,23 @@ def test_obstacle_geoms_are_checked(system):
     # without the back cylinder as an obstacle, a contact with it would count as none
     with pytest.raises(SystemDefinitionError, match="can collide but neither is an obstacle"):
         dataclasses.replace(system, obstacle_geoms=system.obstacle_geoms[:2], _cache={})
+
+
+def test_policy_rollout_at_a_collision_matches_the_gym_env(system):
+    """The batched policy loop stops at the same physics step as the env, with its rewards."""
+    from tracking.gym_env import TaskSpec
+
+    x0 = start(0.0, -2.3)
+    x0[4] = 3.0
+    hover = lambda obs, lo, hi: np.full((len(obs), 4), quad.HOVER_THRUST)  # noqa: E731
+    task = TaskSpec.make(system)
+    res = Tracker(system).rollout_policy(hover, x0[None], task)
+    env = SystemEnv(system)
+    env.reset(seed=0, options={"state": x0})
+    total, terminated = 0.0, False
+    while not terminated:
+        _, reward, terminated, _, info = env.step(np.full(4, quad.HOVER_THRUST))
+        total += reward
+    assert list(res.reason) == ["collision"] and info["collision"]
+    assert res.returns[0] == pytest.approx(total)
+    np.testing.assert_allclose(res.final_state[0], info["state"], atol=1e-9)

@@ -148,7 +148,7 @@ def blueprint(system: System, labels: Sequence[str]):
              for name in list(system.state_names) + list(system.control_names)]
     plots.append(rrb.TimeSeriesView(origin=f"{base}/plots/tracking_error",
                                     name="tracking error"))
-    # the paths of all over the world's fixed geoms (floor, obstacles) of the first
+    # every rollout's paths, over the fixed world geoms (floor, obstacles) of the first one
     paths = [f"+ {base}/world/static/**"] + [
         f"+ /rollouts/{lab}/world/{what}" for lab in labels[:MAX_PATHS_IN_VIEW]
         for what in ("reference_path", "actual_path", "tracked_point")]

@@ -294,8 +294,8 @@ class Tracker:
         Step for step what ``tracking.gym_env.SystemEnv`` computes from the same model: at
         each period the task's clipped control is held for ``task.n_sub`` physics steps; an
         episode ends in the goal radius (``reached``), at a non-finite state, at a collision with
-        an obstacle (``task.failure_reward``) or after ``task.max_steps`` periods. Success is ``system.succeeded`` on the final state;
-        ``returns`` sums the task's rewards. ``progress(k)`` is called once at the end.
+        an obstacle (``task.failure_reward``) or after ``task.max_steps`` periods. Success is
+        ``system.succeeded`` on the final state; ``returns`` sums the task's rewards. ``progress(k)`` is called once at the end.
         """
         s = self.system
         X0 = np.atleast_2d(np.asarray(X0, dtype=float))
@@ -418,7 +418,10 @@ class Tracker:
         loop = closed_loop(self.model, s, x0[ids_all], ur[ids_all, 0], control,
                            max_periods=J, nstep=self.physics_per_control, workers=workers)
         final[ids_all], steps[ids_all] = last[ids_all], loop.steps
-        final[ids_all[loop.collision]] = loop.final[loop.collision]
+        hit = ids_all[loop.collision]
+        final[hit] = loop.final[loop.collision]
+        if record:  # the recorded path ends where the contact is
+            states[hit, steps[hit]] = final[hit]
         final[ids_all[loop.engine_error]] = np.nan
         reason[ids_all[loop.engine_error]] = "diverged"
         reason[ids_all[loop.collision]] = "collision"
@@ -473,7 +476,9 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
 
     A system with ``obstacle_geoms`` is stepped by ``Batch.rollout``, which reports the contact
     count after every physics step: a simulation that touches an obstacle stops there
-    (``collision``; every possible contact involves an obstacle, as the System checks).
+    (``collision``, ``final`` the state at that step; every possible contact involves an
+    obstacle, as the System checks). The initial states are not checked: a start in contact
+    shows at the first step that stays in contact.
     """
     import mujoco
     import mujoco.batch
@@ -512,9 +517,15 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
                 break
             ids = ids[go]
             ctrl_b[ids] = mp.ctrl(x[go], u)
+            bad = np.zeros(len(ids), dtype=bool)
+            rec = None
+            if system.obstacle_geoms:  # buffers of ours survive an engine error in the call
+                rec = {"ncon": np.zeros((len(ids), nstep), np.int32),
+                       "qpos": np.zeros((len(ids), nstep, model.nq)),
+                       "qvel": np.zeros((len(ids), nstep, model.nv))}
             try:
-                if system.obstacle_geoms:
-                    touched = batch.rollout(nstep, ids=ids, record=("ncon",))["ncon"].max(axis=1)
+                if rec is not None:
+                    batch.rollout(nstep, ids=ids, record=tuple(rec), out=rec)
                 else:
                     batch.step(ids, nstep=nstep)
             except mujoco.batch.SimulationError as exc:  # an engine error: those stop
@@ -522,13 +533,16 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
                 engine[ids[bad]] = True
                 steps[ids[bad]] = j
                 running[ids[bad]] = False
-                continue
-            if system.obstacle_geoms and np.any(touched > 0):
-                hit = ids[touched > 0]
-                collision[hit] = True
-                final[hit] = mp.from_mujoco(qpos_b[hit], qvel_b[hit])
-                steps[hit] = j + 1
-                running[hit] = False
+            if rec is not None:
+                touched = (rec["ncon"] > 0) & ~bad[:, None]
+                rows = np.flatnonzero(touched.any(axis=1))
+                if len(rows):  # stop at the first physics step in contact
+                    k = touched[rows].argmax(axis=1)
+                    hit = ids[rows]
+                    collision[hit] = True
+                    final[hit] = mp.from_mujoco(rec["qpos"][rows, k], rec["qvel"][rows, k])
+                    steps[hit] = j + 1
+                    running[hit] = False
     return LoopOutcome(final, steps, engine, collision)
 
 

@@ -231,7 +231,7 @@ def expert_labels(system: System, Z) -> np.ndarray:
 
 
 def class_name(label: int) -> str:
-    """A label as the sides it passes, e.g. 5 -> 'RLR' (front, left, right cylinder)."""
+    """A label as the sides it passes, e.g. 5 -> 'RLR' (left, right, back cylinder)."""
     return "".join("R" if (int(label) >> k) & 1 else "L" for k in range(len(obstacles())))
 
 
@@ -280,8 +280,9 @@ def make_system() -> System:
         rl_task=RLTask(
             state_weights=(0.1,) * 3 + (0.05,) * 3 + (0.05,) * 3 + (0.01,) * 3,
             control_weights=(0.01,) * 4,
-            regions={"near": ((-0.5, -2.0, 1.2, 0, 0, 0, 0, 0, 0, 0, 0, 0),
-                              (0.5, -1.0, 1.8, 0, 0, 0, 0, 0, 0, 0, 0, 0))},
+            # past the cylinders, 1-2 m before the goal
+            regions={"near": ((-0.5, -0.8, 1.2, 0, 0, 0, 0, 0, 0, 0, 0, 0),
+                              (0.5, 0.4, 1.8, 0, 0, 0, 0, 0, 0, 0, 0, 0))},
             goal_radius=0.2,
         ),
         figures=ReportFigures(plane=(0, 1), paths=(0, 1), class_name=class_name),
