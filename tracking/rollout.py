@@ -295,7 +295,8 @@ class Tracker:
         each period the task's clipped control is held for ``task.n_sub`` physics steps; an
         episode ends in the goal radius (``reached``), at a non-finite state, at a collision with
         an obstacle (``task.failure_reward``) or after ``task.max_steps`` periods. Success is
-        ``system.succeeded`` on the final state; ``returns`` sums the task's rewards. ``progress(k)`` is called once at the end.
+        ``system.succeeded`` on the final state; ``returns`` sums the task's rewards.
+        ``progress(k)`` is called once at the end.
         """
         s = self.system
         X0 = np.atleast_2d(np.asarray(X0, dtype=float))
