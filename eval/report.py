@@ -38,7 +38,8 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
     """Write ``<name>.json`` (the rows) and ``<name>.md`` (a table, then notes) atomically.
 
     Optional columns appear when a row has them: the success at a stricter tolerance
-    (``success_strict``) and the authors' code's success rate."""
+    (``success_strict``), the authors' code's success rate, and the failures by reason when a
+    row failed for a reason other than a missed goal (a collision, a divergence, ...)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     js, md = out_dir / f"{name}.json", out_dir / f"{name}.md"
     strict = next((r["strict_tolerance"] for r in rows if r.get("strict_tolerance")), None)
@@ -50,6 +51,9 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
     head += ["oracle", "paper error", "paper success"]
     if authors:
         head.append("authors' code")
+    reasons = any(set(r.get("reasons") or {}) - {"ok", "missed"} for r in rows)
+    if reasons:
+        head.append("failures by reason")
     lines = [f"# {title}", "", "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for r in rows:
         cells = [r["id"], _fmt(r["validation_error"]), _fmt(r.get("mse")),
@@ -61,6 +65,9 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
         if authors:
             rate = r.get("authors_code_success_rate")
             cells.append("—" if rate is None else f"{rate:.3f}")
+        if reasons:
+            failed = {k: v for k, v in sorted((r.get("reasons") or {}).items()) if k != "ok"}
+            cells.append(", ".join(f"{k} {v}" for k, v in failed.items()) or "—")
         lines.append("| " + " | ".join(cells) + " |")
     if notes:
         lines += ["", *notes]
