@@ -708,32 +708,23 @@ def _check_derived_dynamics(s: System, fail) -> None:
         s.ocp, x_lower=tuple(x_lo.tolist()), x_upper=tuple(x_hi.tolist())))
 
 
-def _obstacle_geom_ids(s: System, model) -> np.ndarray:
-    """The ids of ``s.obstacle_geoms`` in ``model``."""
+def _check_obstacles(s: System, fail) -> None:
+    """The obstacle geoms exist, and every geom pair MuJoCo's collision filter tests involves
+    one (so that any contact MuJoCo reports is a contact with an obstacle)."""
     import mujoco
 
-    return np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g)
-                     for g in s.obstacle_geoms], dtype=np.int64)
+    from optimal_control.mjcf_dynamics import contact_pairs
 
-
-def _check_obstacles(s: System, fail) -> None:
-    """The obstacle geoms exist, and every geom pair that can collide involves one (so that
-    any contact MuJoCo reports is a contact with an obstacle)."""
     model = s.model()
-    ids = _obstacle_geom_ids(s, model)
-    if np.any(ids < 0):
-        missing = [g for g, i in zip(s.obstacle_geoms, ids, strict=True) if i < 0]
+    ids = {g: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in s.obstacle_geoms}
+    missing = [g for g, i in ids.items() if i < 0]
+    if missing:
         fail("obstacle_geoms", f"names geoms the MJCF does not have: {', '.join(missing)}")
-    ct = model.geom_contype.astype(np.int64)
-    ca = model.geom_conaffinity.astype(np.int64)
-    can = ((ct[:, None] & ca[None, :]) | (ca[:, None] & ct[None, :])) != 0
-    can &= model.geom_bodyid[:, None] != model.geom_bodyid[None, :]
-    can[ids, :] = can[:, ids] = False
-    if model.npair:
-        fail("obstacle_geoms", "cannot be checked with explicit <contact><pair> elements")
-    if np.any(can):
-        a, b = np.argwhere(can)[0]
-        fail("obstacle_geoms", f"geoms {int(a)} and {int(b)} can collide but neither is an "
+    other = [(a, b) for a, b in contact_pairs(model)
+             if a not in ids.values() and b not in ids.values()]
+    if other:
+        a, b = other[0]
+        fail("obstacle_geoms", f"geoms {a} and {b} can collide but neither is an "
                                "obstacle: contacts would be ambiguous (set their contype/"
                                "conaffinity to 0)")
 

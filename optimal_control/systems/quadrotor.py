@@ -41,7 +41,6 @@ from optimal_control.system import (
     RLTask,
     Sampling,
     System,
-    TrackingSettings,
     Validation,
 )
 
@@ -276,7 +275,6 @@ def make_system() -> System:
         expert_labels=expert_labels,
         n_experts=2 ** 3,
         obstacle_geoms=tuple(name for name, *_ in obstacles()),
-        tracking=TrackingSettings(),
         rl_task=RLTask(
             state_weights=(0.1,) * 3 + (0.05,) * 3 + (0.05,) * 3 + (0.01,) * 3,
             control_weights=(0.01,) * 4,
