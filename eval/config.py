@@ -6,6 +6,7 @@ Layout (every table optional except ``system`` and ``[[models]]``)::
     seed = 0                     # datasets, models, .rrd sampling
     workers = 2                  # processes / simulation threads
     [data]      train_n, validation_n               (default: the system's sizes)
+                validation_cold_fraction            (share solved from every cold start)
     [tracking]  the fields of the system's TrackingSettings (control_rate, settle_time, ...)
     [rerun]     successes_logged, failures_logged   (per model)
     [report]    name (file stem of the table), title
@@ -42,6 +43,10 @@ AUTHORS_CODE_KEYS = ("success_rate",)
 class DataSettings:
     train_n: int | None = None       # training samples [the system's default]
     validation_n: int | None = None  # validation samples [the system's default]
+    # share of the validation states solved from every cold start, the rest filled warm from
+    # them and swept (`trajmoe generate --cold-fraction`) [all when n <= the system's
+    # cold_samples]
+    validation_cold_fraction: float | None = None
 
 
 @dataclass(frozen=True)

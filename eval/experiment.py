@@ -9,8 +9,10 @@ rollout results are stored per model.
 from __future__ import annotations
 
 import hashlib
+import os
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -169,11 +171,37 @@ class ExperimentResult:
     # mean absolute error of the prediction against the exact solution, per validation state
     own_class: dict[str, np.ndarray] = field(default_factory=dict)
     abs_error: dict[str, np.ndarray] = field(default_factory=dict)
+    stages: list[dict] = field(default_factory=list)  # StageClock.rows: wall and CPU per stage
 
 
 def _stage(msg: str, quiet: bool) -> None:
     if not quiet:
         print(f"[trajmoe] {msg}", file=sys.stderr, flush=True)
+
+
+def _cpu_seconds() -> float:
+    """CPU time of this process (all its threads) and of its ended worker processes."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+class StageClock:
+    """Wall and CPU seconds of each stage of a run, in order (``rows``). A stage reused from an
+    earlier run shows only the time it took to load it."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.rows: list[dict] = []
+
+    @contextmanager
+    def __call__(self, stage: str, message: str | None = None):
+        _stage(message or stage, self.quiet)
+        wall, cpu = time.perf_counter(), _cpu_seconds()
+        try:
+            yield
+        finally:
+            self.rows.append({"stage": stage, "wall_s": round(time.perf_counter() - wall, 1),
+                              "cpu_s": round(_cpu_seconds() - cpu, 1)})
 
 
 def _ppo_row(cfg: ExperimentConfig, system: System, region: str, val, tracker, out: Path,
@@ -208,7 +236,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
     successes. Stages already done are reused."""
     from tqdm import tqdm
 
-    from eval.report import experiment_notes, format_table, write_table
+    from eval.report import experiment_notes, format_table, stage_table, write_stages, write_table
     from optimal_control.generate import generate
     from tracking import log_rollouts
 
@@ -218,12 +246,15 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
     tracker = cfg.tracker(system)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _stage(f"{system.name}: datasets in {out / 'data'}", quiet)
-    train = generate(cfg.system, str(out / "data" / "train"), split="train", n=cfg.data.train_n,
-                     seed=cfg.seed, workers=cfg.workers, progress=not quiet)
-    val = generate(cfg.system, str(out / "data" / "validation"), split="validation",
-                   n=cfg.data.validation_n, seed=cfg.seed, workers=cfg.workers,
-                   progress=not quiet)
+    clock = StageClock(quiet)
+    with clock("training set", f"{system.name}: datasets in {out / 'data'}"):
+        train = generate(cfg.system, str(out / "data" / "train"), split="train",
+                         n=cfg.data.train_n, seed=cfg.seed, workers=cfg.workers,
+                         progress=not quiet)
+    with clock("validation set"):
+        val = generate(cfg.system, str(out / "data" / "validation"), split="validation",
+                       n=cfg.data.validation_n, seed=cfg.seed, workers=cfg.workers,
+                       cold_fraction=cfg.data.validation_cold_fraction, progress=not quiet)
     conv = val.converged
 
     def rollouts(name: str, source, states, key: dict) -> Evaluation:
@@ -241,15 +272,17 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
         finally:
             bar.close()
 
-    _stage(f"oracle: tracking the {int(conv.sum())} exact solutions", quiet)
-    oracle = rollouts("oracle", Oracle(val.Z[conv]), val.P[conv], {"model": "oracle"})
-    fit_all(cfg, system, train, out / "models", quiet=quiet)
+    with clock("rollouts oracle",
+               f"oracle: tracking the {int(conv.sum())} exact solutions"):
+        oracle = rollouts("oracle", Oracle(val.Z[conv]), val.P[conv], {"model": "oracle"})
+    with clock(f"training ({len(cfg.models)} models, {cfg.workers} at a time)"):
+        fit_all(cfg, system, train, out / "models", quiet=quiet)
     rows, results, models, own_class, abs_error = [], {}, {}, {}, {}
     strict = cfg.report.strict_tolerance
     for spec in cfg.models:
-        _stage(f"model {spec.id}", quiet)
         model, _ = fit_or_load(spec, system, train, out / "models" / spec.id, cfg.seed)
-        ev = rollouts(spec.id, model, val.P, {"model": model.metadata_})
+        with clock(f"rollouts {spec.id}", f"model {spec.id}"):
+            ev = rollouts(spec.id, model, val.P, {"model": model.metadata_})
         results[spec.id], models[spec.id] = ev.rollouts, model
         rows.append({
             "id": spec.id,
@@ -275,40 +308,41 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
 
     if cfg.rl is not None:
         for region in cfg.rl.regions:
-            _stage(f"ppo {region}", quiet)
-            ev, row = _ppo_row(cfg, system, region, val, tracker, out, quiet)
+            with clock(f"ppo {region} (training and rollouts)"):
+                ev, row = _ppo_row(cfg, system, region, val, tracker, out, quiet)
             results[row["id"]] = ev.rollouts
             rows.append({**row, "oracle_success": oracle.n_success if region == "full"
                          else None})
 
-    _stage("figures and Rerun log", quiet)
     from eval import figures
 
-    files = figures.system_figures(cfg, system, train, models, out, val=val)
-    files["success"] = str(figures.success_bars(rows, out / "success.png",
-                                                title=f"{system.name}: rollout success"))
-    files["final_errors"] = str(figures.final_state_errors(
-        {"oracle": oracle.rollouts.error, **{k: r.error for k, r in results.items()}},
-        system.success_tolerance, out / "final_state_error.png"))
-    tracked = {k: r for k, r in results.items() if r.Z.shape[1]}  # a policy has no reference
-    logged = logged_rollouts(tracked, failures=cfg.rerun.failures_logged,
-                             successes=cfg.rerun.successes_logged, seed=cfg.seed)
-    if logged is not None:
-        files["rrd"] = log_rollouts(out / f"{system.name}_rollouts.rrd", system, logged[0],
-                                    labels=logged[1], tracker=tracker, workers=cfg.workers)
+    with clock("figures and Rerun log"):
+        files = figures.system_figures(cfg, system, train, models, out, val=val)
+        files["success"] = str(figures.success_bars(rows, out / "success.png",
+                                                    title=f"{system.name}: rollout success"))
+        files["final_errors"] = str(figures.final_state_errors(
+            {"oracle": oracle.rollouts.error, **{k: r.error for k, r in results.items()}},
+            system.success_tolerance, out / "final_state_error.png"))
+        tracked = {k: r for k, r in results.items() if r.Z.shape[1]}  # a policy: no reference
+        logged = logged_rollouts(tracked, failures=cfg.rerun.failures_logged,
+                                 successes=cfg.rerun.successes_logged, seed=cfg.seed)
+        if logged is not None:
+            files["rrd"] = log_rollouts(out / f"{system.name}_rollouts.rrd", system, logged[0],
+                                        labels=logged[1], tracker=tracker, workers=cfg.workers)
     confidence = {mid: float(m.predict_proba(val.P).max(axis=1).mean())
                   for mid, m in models.items() if hasattr(m, "predict_proba")}
     result = ExperimentResult(rows=rows, out=out, files=files, seconds=0.0,
                               errors={k: r.error for k, r in results.items()},
                               gate_confidence=confidence, own_class=own_class,
-                              abs_error=abs_error)
+                              abs_error=abs_error, stages=clock.rows)
     notes = experiment_notes(cfg, system, train, models, result)
     result.seconds = time.perf_counter() - t_start
-    notes += ["", f"Wall time of this run: {result.seconds:.0f} s (cached stages are reused)."]
+    notes += ["", *stage_table(clock.rows, result.seconds, fits=rows)]
     name = cfg.report.name or system.name
     js, md = write_table(rows, out, name, notes=notes, tolerance=system.success_tolerance,
                          title=cfg.report.title or f"{system.name}: rollout success")
-    result.files.update(table_json=str(js), table_md=str(md))
+    result.files.update(table_json=str(js), table_md=str(md),
+                        stages=str(write_stages(clock.rows, result.seconds, out)))
     if not quiet:
         print(format_table(rows))
         print(f"\nwrote {md}, {js} and figures/.rrd in {out} ({result.seconds:.0f} s)")

@@ -78,19 +78,43 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
     return js, md
 
 
+def stage_table(stages: list[dict], total: float, fits: list[dict] = ()) -> list[str]:
+    """Markdown lines: where the run's time went (wall and CPU per stage), then each row's
+    fit time (recorded when the model was trained, possibly by an earlier run)."""
+    lines = ["## Where the time went", "",
+             f"Wall time of this run: {total:.0f} s. A stage done by an earlier run shows only "
+             "its loading time; CPU counts every thread and worker process.", "",
+             "| stage | wall (s) | CPU (s) |", "|---|---|---|"]
+    lines += [f"| {s['stage']} | {s['wall_s']:.1f} | {s['cpu_s']:.1f} |" for s in stages]
+    timed = [r for r in fits if r.get("fit_seconds") is not None]
+    if timed:
+        lines += ["", "Fit time of each model (one thread; when it was trained): " + ", ".join(
+            f"{r['id']} {r['fit_seconds']:.0f} s" for r in timed) + "."]
+    return lines
+
+
+def write_stages(stages: list[dict], total: float, out_dir: Path) -> Path:
+    """``stages.json``: the run's stages with their wall and CPU seconds, and the total."""
+    path = out_dir / "stages.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"wall_s": round(total, 1), "stages": stages}, indent=2) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
 def format_table(rows: list[dict]) -> str:
     """A plain-text table for the terminal."""
     strict = next((r["strict_tolerance"] for r in rows if r.get("strict_tolerance")), None)
     extra = f"{f'< {strict:g}':>10}" if strict is not None else ""
     head = (f"{'model':<24}{'val. error':>11}{'success':>10}{extra}{'oracle':>9}"
-            f"{'paper err':>11}{'paper succ':>11}")
+            f"{'paper err':>11}{'paper succ':>11}{'fit (s)':>9}")
     out = [head, "-" * len(head)]
     for r in rows:
         cell = f"{r.get('success_strict', '—'):>10}" if strict is not None else ""
         out.append(
             f"{r['id']:<24}{_fmt(r['validation_error']):>11}{r['success']:>6}/{r['n']:<4}{cell}"
             f"{_fmt(r.get('oracle_success')):>8}{_fmt(r.get('paper_validation_error'), 3):>11}"
-            f"{_paper_success(r):>11}"
+            f"{_paper_success(r):>11}{_fmt(r.get('fit_seconds'), 0):>9}"
         )
     return "\n".join(out)
 

@@ -32,7 +32,18 @@ from moe.networks import ScaledMLP
 from moe.persistence import package_versions, read_model, write_model
 from moe.scaling import Standardizer
 from moe.training import EpochReport, ProgressFn, TqdmProgress, Trainer
-from moe.validation import Constraint, check_params, int_at_least, is_int, is_real, positive_real
+from moe.validation import (
+    Constraint,
+    check_params,
+    int_at_least,
+    is_int,
+    is_real,
+    one_of,
+    positive_real,
+)
+
+#: Learning-rate schedules of ``lr_schedule``.
+LR_SCHEDULES = ("constant", "cosine")
 
 #: Estimator classes by name, for :func:`load_model` (filled by ``__init_subclass__``).
 _KINDS: dict[str, type[NetworkEstimator]] = {}
@@ -61,6 +72,7 @@ class NetworkEstimator(BaseEstimator, ABC):
             "'auto' or an int in the range [1, inf)",
         ),
         "lr": positive_real(),
+        "lr_schedule": one_of(LR_SCHEDULES),
         "patience": int_at_least(1),
         "tol": Constraint(lambda v: is_real(v) and 0 <= v < 1, "a float in the range [0, 1)"),
         "validation_fraction": Constraint(
@@ -99,6 +111,7 @@ class NetworkEstimator(BaseEstimator, ABC):
             self.tol,
             self.n_threads,
             progress,
+            self.lr_schedule,
         )
 
     def _seeds(self, n: int) -> list[int]:

@@ -109,7 +109,8 @@ class MoE(RegressorMixin, NetworkEstimator):
             ``"argmax"``.
         max_epochs: Epoch budget of every stage.
         batch_size: Minibatch size, or ``"auto"`` (about 32 batches per epoch, in [32, 1024]).
-        lr: Adam learning rate.
+        lr: Adam learning rate (the peak one under ``lr_schedule="cosine"``).
+        lr_schedule: ``"constant"`` or ``"cosine"`` (decaying to 0 over ``max_epochs``).
         patience: Epochs without held-out progress before a stage stops.
         tol: Relative decrease of the best held-out loss that counts as progress.
         validation_fraction: Share of the samples held out for early stopping.
@@ -172,6 +173,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         max_epochs: int = 1000,
         batch_size: int | str = "auto",
         lr: float = 1e-3,
+        lr_schedule: str = "constant",
         patience: int = 50,
         tol: float = 1e-3,
         validation_fraction: float = 0.2,
@@ -189,6 +191,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         self.max_epochs = max_epochs
         self.batch_size = batch_size
         self.lr = lr
+        self.lr_schedule = lr_schedule
         self.patience = patience
         self.tol = tol
         self.validation_fraction = validation_fraction

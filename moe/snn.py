@@ -26,7 +26,8 @@ class SNN(RegressorMixin, NetworkEstimator):
         hidden: Hidden-layer widths, e.g. ``(300,)`` (pendulum) or ``(200, 200)`` (vehicle).
         max_epochs: Epoch budget.
         batch_size: Minibatch size, or ``"auto"`` (about 32 batches per epoch, in [32, 1024]).
-        lr: Adam learning rate.
+        lr: Adam learning rate (the peak one under ``lr_schedule="cosine"``).
+        lr_schedule: ``"constant"`` or ``"cosine"`` (decaying to 0 over ``max_epochs``).
         patience: Epochs without held-out progress before stopping.
         tol: Relative decrease of the best held-out loss that counts as progress.
         validation_fraction: Share of the samples held out for early stopping.
@@ -54,6 +55,7 @@ class SNN(RegressorMixin, NetworkEstimator):
         max_epochs: int = 1000,
         batch_size: int | str = "auto",
         lr: float = 1e-3,
+        lr_schedule: str = "constant",
         patience: int = 50,
         tol: float = 1e-3,
         validation_fraction: float = 0.2,
@@ -65,6 +67,7 @@ class SNN(RegressorMixin, NetworkEstimator):
         self.max_epochs = max_epochs
         self.batch_size = batch_size
         self.lr = lr
+        self.lr_schedule = lr_schedule
         self.patience = patience
         self.tol = tol
         self.validation_fraction = validation_fraction

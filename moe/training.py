@@ -33,6 +33,7 @@ class EpochReport:
         val_accuracy: Held-out accuracy (classifier only, else ``None``).
         best_epoch: Epoch whose weights are kept so far.
         done: True on the stage's last epoch (early stop or budget reached).
+        lr: The learning rate of the epoch (see ``lr_schedule``).
     """
 
     stage: str
@@ -43,6 +44,7 @@ class EpochReport:
     val_accuracy: float | None
     best_epoch: int
     done: bool
+    lr: float | None = None
 
     def record(self) -> dict[str, float | int | None]:
         """The per-epoch entry stored in ``history_``."""
@@ -143,11 +145,13 @@ class Trainer:
     Attributes:
         max_epochs: Epoch budget of every stage.
         batch_size: Minibatch size, or ``"auto"`` (see :meth:`batch_for`).
-        lr: Adam learning rate.
+        lr: Adam learning rate (the peak one under ``lr_schedule="cosine"``).
         patience: Stop after this many epochs without held-out progress.
         tol: Relative decrease of the best held-out loss that counts as progress.
         n_threads: Torch threads while training.
         progress: Called with an :class:`EpochReport` after every epoch.
+        lr_schedule: ``"constant"``, or ``"cosine"``: the rate decays from ``lr`` to 0 along a
+            half cosine over ``max_epochs`` (stepped once per epoch).
     """
 
     max_epochs: int
@@ -157,6 +161,7 @@ class Trainer:
     tol: float
     n_threads: int
     progress: ProgressFn | None
+    lr_schedule: str = "constant"
 
     def batch_for(self, n_train: int) -> int:
         """Minibatch size for ``n_train`` samples.
@@ -247,6 +252,8 @@ class Trainer:
         batch = self.batch_for(n)
         params = [p for p in module.parameters() if p.requires_grad]
         optimizer = torch.optim.Adam(params, lr=self.lr, fused=True)  # ~2x faster steps on CPU
+        schedule = (torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, self.max_epochs)
+                    if self.lr_schedule == "cosine" else None)
         best_key: tuple[float, ...] | None = None
         best_state: dict[str, torch.Tensor] = {}
         best_epoch = last_progress = 0
@@ -276,14 +283,15 @@ class Trainer:
                 best_key, best_epoch = key, epoch
                 best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
             done = epoch - last_progress >= self.patience or epoch == self.max_epochs
-            report = EpochReport(
-                stage, epoch, self.max_epochs, total / n, val_loss, val_acc, best_epoch, done
-            )
+            report = EpochReport(stage, epoch, self.max_epochs, total / n, val_loss, val_acc,
+                                 best_epoch, done, optimizer.param_groups[0]["lr"])
             history.append(report.record())
             if self.progress is not None:
                 self.progress(report)
             if done:
                 break
+            if schedule is not None:
+                schedule.step()
         module.load_state_dict(best_state)
         module.eval()
         return history

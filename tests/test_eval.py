@@ -192,6 +192,16 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
     assert rows[0]["success_strict"] == int(np.sum(errors < 0.1)) <= rows[0]["success"]
     assert "| 0.863 |" in md and "- A difference on purpose." in md
     assert "## moe-auto: the groups found from the data" in md and "adjusted Rand" in md
+    # where the time went: every stage with its wall and CPU seconds, and each row's fit time
+    stages = json.loads((out / "stages.json").read_text())["stages"]
+    names = [s["stage"] for s in stages]
+    assert names[:4] == ["training set", "validation set", "rollouts oracle",
+                         "training (3 models, 2 at a time)"]
+    assert names[4:] == ["rollouts snn", "rollouts moe-kmeans-4", "rollouts moe-auto",
+                         "figures and Rerun log"]
+    assert stages[0]["cpu_s"] > 0 and stages[3]["wall_s"] > 0
+    assert "## Where the time went" in md and f"| training set | {stages[0]['wall_s']:.1f} |" in md
+    assert f"snn {rows[0]['fit_seconds']:.0f} s" in md
     # the .rrd holds one subtree per logged rollout, named by model, index and reason
     reader = rr.chunk.RrdReader(first.files["rrd"])
     entities = {c.entity_path for c in reader.store().stream()}

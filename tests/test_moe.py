@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import pickle
 import threading
 
@@ -527,6 +528,23 @@ def test_bad_parameters_are_reported_at_fit(data, model, message):
     P, Z, labels = data
     with pytest.raises(MoEError, match=message):
         model.fit(P, Z, labels) if isinstance(model, MoE) else model.fit(P, Z)
+
+
+def test_cosine_schedule_decays_the_rate_from_lr_to_zero_over_the_budget(data):
+    P, Z, labels = data
+    reports = []
+    kw = dict(max_epochs=12, patience=100, lr=4e-3, random_state=0)
+    MoE(2, classifier_hidden=(8,), regressor_hidden=(8,), lr_schedule="cosine", **kw).fit(
+        P, Z, labels, progress=reports.append)
+    for stage in ("classifier", "regressor 1/2", "regressor 2/2"):
+        lrs = [r.lr for r in reports if r.stage == stage]
+        expected = [2e-3 * (1 + math.cos(math.pi * e / 12)) for e in range(12)]
+        np.testing.assert_allclose(lrs, expected, rtol=1e-12, atol=1e-15)
+    constant = []
+    SNN((8,), **kw).fit(P, Z, progress=constant.append)
+    assert {r.lr for r in constant} == {4e-3}
+    with pytest.raises(MoEError, match="The 'lr_schedule' parameter of SNN must be a str among"):
+        SNN(lr_schedule="step").fit(P, Z)
 
 
 def test_predict_before_fit_and_on_wrong_shapes(mixture, snn):
