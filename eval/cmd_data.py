@@ -54,6 +54,8 @@ def register(sub) -> None:
     info.add_argument("--audit", type=int, default=0, metavar="K",
                       help="also check global optimality on K seeded random samples (every cold "
                       "start and a warm re-solve from each of the 8 nearest neighbours)")
+    info.add_argument("--workers", type=int, default=1,
+                      help="worker processes of the audit [1]")
     info.set_defaults(func=cmd_info)
 
 
@@ -83,9 +85,11 @@ def cmd_info(args) -> int:
 
         if args.audit < 0:
             raise TrajmoeError(f"--audit must be >= 0, got {args.audit}")
+        if args.workers < 1:
+            raise TrajmoeError(f"--workers must be >= 1, got {args.workers}")
         rng = np.random.default_rng(0)
         idx = np.sort(rng.permutation(len(ds))[: args.audit])
-        info["audit"] = audit(ds, idx, k=8, progress=not args.json)
+        info["audit"] = audit(ds, idx, k=8, progress=not args.json, workers=args.workers)
     if args.json:
         print(json.dumps(info, indent=1, sort_keys=True, default=_jsonable))
     else:

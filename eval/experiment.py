@@ -255,6 +255,8 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
         val = generate(cfg.system, str(out / "data" / "validation"), split="validation",
                        n=cfg.data.validation_n, seed=cfg.seed, workers=cfg.workers,
                        cold_fraction=cfg.data.validation_cold_fraction, progress=not quiet)
+    for row, ds in zip(clock.rows, (train, val)):  # what making them took, perhaps earlier
+        row["generated_wall_s"] = ds.manifest.get("wall_time_s")
     conv = val.converged
 
     def rollouts(name: str, source, states, key: dict) -> Evaluation:

@@ -83,9 +83,11 @@ def stage_table(stages: list[dict], total: float, fits: list[dict] = ()) -> list
     fit time (recorded when the model was trained, possibly by an earlier run)."""
     lines = ["## Where the time went", "",
              f"Wall time of this run: {total:.0f} s. A stage done by an earlier run shows only "
-             "its loading time; CPU counts every thread and worker process.", "",
-             "| stage | wall (s) | CPU (s) |", "|---|---|---|"]
-    lines += [f"| {s['stage']} | {s['wall_s']:.1f} | {s['cpu_s']:.1f} |" for s in stages]
+             "its loading time (a dataset's generation time is in its manifest, beside); CPU "
+             "counts every thread and worker process.", "",
+             "| stage | wall (s) | CPU (s) | generation (s) |", "|---|---|---|---|"]
+    lines += [f"| {s['stage']} | {s['wall_s']:.1f} | {s['cpu_s']:.1f} | "
+              f"{_fmt(s.get('generated_wall_s'), 0)} |" for s in stages]
     timed = [r for r in fits if r.get("fit_seconds") is not None]
     if timed:
         lines += ["", "Fit time of each model (one thread; when it was trained): " + ", ".join(

@@ -340,38 +340,70 @@ def now() -> float:
     return time.perf_counter()
 
 
-def audit(ds, indices=None, k: int = 8, transcription=None, progress: bool = False) -> dict:
+def audit(ds, indices=None, k: int = 8, progress: bool = False, workers: int = 1,
+          jit: bool = True, chunk: int = 25) -> dict:
     """Global-optimality check of a loaded dataset: for each sample (all, or ``indices``), try
     every cold start and a warm re-solve (primal only) from the stored solution of each of its k
     nearest neighbours; count the samples where one of them is cheaper (by IMPROVE_RTOL) than the
-    stored cost. Returns {"checked", "optimal", "fraction", "cheaper": [indices]}."""
-    from optimal_control.ocp import Transcription
+    stored cost. ``workers`` processes share the samples (``chunk`` per task; the result does
+    not depend on either); ``jit``: the NLP compiled as the generator compiles it. Returns
+    {"checked", "optimal", "fraction", "cheaper": [indices]}."""
+    from optimal_control.backends import LocalBackend
+    from optimal_control.ocp import Transcription, compile_library
 
     system = ds.system
-    tr = transcription or Transcription(system)
+    library = compile_library(system) if jit else None
     nb = neighbour_graph(system, ds.P, k)
     idx = np.arange(len(ds)) if indices is None else np.asarray(indices)
-    cheaper = []
-    it = idx
+    spec = ds.manifest.get("system_spec", ds.manifest["system"])
+
+    def tasks():
+        for start in range(0, len(idx), chunk):
+            rows = idx[start:start + chunk]
+            yield {"spec": spec, "library": library, "indices": rows, "P": ds.P[rows],
+                   "cost": np.where(ds.converged[rows], ds.cost[rows], np.inf),
+                   "neighbours": [[(int(ds.goal[j]), ds.Z[j]) for j in nb[i] if ds.converged[j]]
+                                  for i in rows]}
+
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(idx, desc="audit", unit="sample")
-    zx, zg = np.zeros(tr.nw), np.zeros(tr.ng)
-    for i in it:
-        cost = ds.cost[i] if ds.converged[i] else np.inf
-        found = False
-        for g, guess in system.ocp.starts:
-            r = tr.solve_cold(ds.P[i], g, guess)
-            if r.converged and improves(r.cost, cost):
-                found = True
-        for j in nb[i]:
-            if ds.converged[j]:
-                r = tr.solve(ds.P[i], int(ds.goal[j]), ds.Z[j], zx, zg)
-                if r.converged and improves(r.cost, cost):
-                    found = True
-        if found:
-            cheaper.append(int(i))
+        bar = tqdm(total=len(idx), desc="audit", unit="sample")
+    cheaper = []
+    with LocalBackend(workers) as be:
+        if workers == 1:  # inline, on the loaded System (which may not resolve by its spec)
+            tr = Transcription(system, library=library)
+            results = (audit_task(task, tr) for task in tasks())
+        else:
+            results = be.imap_unordered(audit_task, tasks())
+        for found, n_done in results:
+            cheaper += found
+            if bar is not None:
+                bar.update(n_done)
+    if bar is not None:
+        bar.close()
     n = len(idx)
     return {"checked": int(n), "optimal": int(n - len(cheaper)),
-            "fraction": float((n - len(cheaper)) / max(1, n)), "cheaper": cheaper}
+            "fraction": float((n - len(cheaper)) / max(1, n)), "cheaper": sorted(cheaper)}
+
+
+def audit_task(task: dict, tr=None) -> tuple[list[int], int]:
+    """The samples of one audit task that a cold start or a neighbour's solution makes cheaper,
+    and how many samples it checked."""
+    tr = tr or worker_transcription(task["spec"], task["library"])
+    zx, zg = np.zeros(tr.nw), np.zeros(tr.ng)
+    found = []
+    with counted_nan_warnings():
+        for i, p, cost, nbrs in zip(task["indices"], task["P"], task["cost"],
+                                    task["neighbours"]):
+            better = False
+            for g, guess in tr.system.ocp.starts:
+                r = tr.solve_cold(p, g, guess)
+                better |= bool(r.converged and improves(r.cost, cost))
+            for goal, z in nbrs:
+                r = tr.solve(p, goal, z, zx, zg)
+                better |= bool(r.converged and improves(r.cost, cost))
+            if better:
+                found.append(int(i))
+    return found, len(task["indices"])

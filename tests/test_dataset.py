@@ -145,6 +145,19 @@ def test_cli_info(reference, capsys):
     assert audit["checked"] == 3 and audit["optimal"] == 3
 
 
+def test_audit_finds_planted_dearer_samples_alike_on_one_and_two_workers(reference):
+    import copy
+
+    from optimal_control.solve import audit
+
+    ds = copy.copy(reference)
+    ds.meta = {**reference.meta, "cost": reference.meta["cost"].copy()}
+    ds.meta["cost"][[2, 7]] *= 1.01  # stored solutions now look 1% dearer than a re-solve
+    serial = audit(ds, np.arange(12), k=8)
+    assert serial["cheaper"] == [2, 7] and serial["optimal"] == 10
+    assert audit(ds, np.arange(12), k=8, workers=2, chunk=5) == serial
+
+
 @pytest.mark.parametrize("argv,needle", [
     (["generate", "no-such-system", "--out", "{tmp}/x"], "unknown system"),
     (["generate", "pendulum", "--out", "{tmp}/x", "--n", "0"], "--n"),

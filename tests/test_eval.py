@@ -201,6 +201,8 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
                          "figures and Rerun log"]
     assert stages[0]["cpu_s"] > 0 and stages[3]["wall_s"] > 0
     assert "## Where the time went" in md and f"| training set | {stages[0]['wall_s']:.1f} |" in md
+    made = json.loads((out / "data" / "train" / "manifest.json").read_text())["wall_time_s"]
+    assert stages[0]["generated_wall_s"] == made
     assert f"snn {rows[0]['fit_seconds']:.0f} s" in md
     # the .rrd holds one subtree per logged rollout, named by model, index and reason
     reader = rr.chunk.RrdReader(first.files["rrd"])
