@@ -64,19 +64,28 @@ def final_state_errors(errors: dict[str, np.ndarray], tolerance: float, path: Pa
 
 
 def success_bars(rows: list[dict], path: Path, *, title: str) -> Path:
-    """Success count per model beside the paper's and the oracle's."""
-    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)), 4))
+    """Success count per model beside the paper's, the authors' code's (its published rate
+    times n, when a row has one) and the oracle's, each bar labelled with its count."""
+    fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(rows)), 4))
     x = np.arange(len(rows))
-    ours = [r["success"] for r in rows]
-    paper = [r.get("paper_success") or 0 for r in rows]
-    ax.bar(x - 0.2, ours, 0.4, label="trajmoe")
-    ax.bar(x + 0.2, paper, 0.4, label="paper", alpha=0.6)
+    bars = {"trajmoe": [r["success"] for r in rows],
+            "paper": [r.get("paper_success") or 0 for r in rows]}
+    if any(r.get("authors_code_success_rate") is not None for r in rows):
+        bars["authors' code"] = [round((r.get("authors_code_success_rate") or 0) * r["n"])
+                                 for r in rows]
+    width = 0.8 / len(bars)
+    for i, (label, values) in enumerate(bars.items()):
+        drawn = ax.bar(x + (i - (len(bars) - 1) / 2) * width, values, width, label=label,
+                       alpha=1.0 if i == 0 else 0.6)
+        ax.bar_label(drawn, labels=[str(v) if v else "" for v in values], fontsize=7,
+                     rotation=90, padding=2)
     if rows:
         ax.axhline(rows[0]["oracle_success"], color="k", lw=1, ls=":", label="oracle")
+        ax.set_ylim(0, 1.25 * rows[0]["n"])
     ax.set_xticks(x, [r["id"] for r in rows], rotation=30, ha="right")
     ax.set_ylabel(f"success out of {rows[0]['n'] if rows else 0}")
     ax.set_title(title)
-    ax.legend(loc="lower right")
+    ax.legend(loc="upper left", ncol=len(bars) + 1, fontsize=8)
     return _save(fig, path)
 
 
