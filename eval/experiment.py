@@ -171,7 +171,6 @@ class ExperimentResult:
     # mean absolute error of the prediction against the exact solution, per validation state
     own_class: dict[str, np.ndarray] = field(default_factory=dict)
     abs_error: dict[str, np.ndarray] = field(default_factory=dict)
-    stages: list[dict] = field(default_factory=list)  # StageClock.rows: wall and CPU per stage
 
 
 def _stage(msg: str, quiet: bool) -> None:
@@ -195,13 +194,16 @@ class StageClock:
 
     @contextmanager
     def __call__(self, stage: str, message: str | None = None):
+        """Time the block as ``stage``; yields its row, to which the block may add fields."""
         _stage(message or stage, self.quiet)
+        row = {"stage": stage}
+        self.rows.append(row)
         wall, cpu = time.perf_counter(), _cpu_seconds()
         try:
-            yield
+            yield row
         finally:
-            self.rows.append({"stage": stage, "wall_s": round(time.perf_counter() - wall, 1),
-                              "cpu_s": round(_cpu_seconds() - cpu, 1)})
+            row.update(wall_s=round(time.perf_counter() - wall, 1),
+                       cpu_s=round(_cpu_seconds() - cpu, 1))
 
 
 def _ppo_row(cfg: ExperimentConfig, system: System, region: str, val, tracker, out: Path,
@@ -247,16 +249,17 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     clock = StageClock(quiet)
-    with clock("training set", f"{system.name}: datasets in {out / 'data'}"):
+    # each dataset's row also gets what making it took (perhaps in an earlier run)
+    with clock("training set", f"{system.name}: datasets in {out / 'data'}") as row:
         train = generate(cfg.system, str(out / "data" / "train"), split="train",
                          n=cfg.data.train_n, seed=cfg.seed, workers=cfg.workers,
                          progress=not quiet)
-    with clock("validation set"):
+        row["generated_wall_s"] = train.manifest.get("wall_time_s")
+    with clock("validation set") as row:
         val = generate(cfg.system, str(out / "data" / "validation"), split="validation",
                        n=cfg.data.validation_n, seed=cfg.seed, workers=cfg.workers,
                        cold_fraction=cfg.data.validation_cold_fraction, progress=not quiet)
-    for row, ds in zip(clock.rows, (train, val)):  # what making them took, perhaps earlier
-        row["generated_wall_s"] = ds.manifest.get("wall_time_s")
+        row["generated_wall_s"] = val.manifest.get("wall_time_s")
     conv = val.converged
 
     def rollouts(name: str, source, states, key: dict) -> Evaluation:
@@ -336,7 +339,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
     result = ExperimentResult(rows=rows, out=out, files=files, seconds=0.0,
                               errors={k: r.error for k, r in results.items()},
                               gate_confidence=confidence, own_class=own_class,
-                              abs_error=abs_error, stages=clock.rows)
+                              abs_error=abs_error)
     notes = experiment_notes(cfg, system, train, models, result)
     result.seconds = time.perf_counter() - t_start
     notes += ["", *stage_table(clock.rows, result.seconds, fits=rows)]

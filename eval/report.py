@@ -97,10 +97,10 @@ def stage_table(stages: list[dict], total: float, fits: list[dict] = ()) -> list
 
 def write_stages(stages: list[dict], total: float, out_dir: Path) -> Path:
     """``stages.json``: the run's stages with their wall and CPU seconds, and the total."""
+    from optimal_control.dataset import atomic_write_json
+
     path = out_dir / "stages.json"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({"wall_s": round(total, 1), "stages": stages}, indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic_write_json(str(path), {"wall_s": round(total, 1), "stages": stages})
     return path
 
 

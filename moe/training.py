@@ -44,7 +44,7 @@ class EpochReport:
     val_accuracy: float | None
     best_epoch: int
     done: bool
-    lr: float | None = None
+    lr: float
 
     def record(self) -> dict[str, float | int | None]:
         """The per-epoch entry stored in ``history_``."""

@@ -396,7 +396,7 @@ def audit_task(task: dict, tr=None) -> tuple[list[int], int]:
     found = []
     with counted_nan_warnings():
         for i, p, cost, nbrs in zip(task["indices"], task["P"], task["cost"],
-                                    task["neighbours"]):
+                                    task["neighbours"], strict=True):
             better = False
             for g, guess in tr.system.ocp.starts:
                 r = tr.solve_cold(p, g, guess)
