@@ -34,12 +34,13 @@ def register(sub) -> None:
     g.add_argument("--max-sweeps", type=int, default=6)
     g.add_argument("--cold-fraction", type=float, default=None,
                    help="share of samples solved from every cold start (default: all when "
-                   "n <= 10000, else a seeded subset of 10000); the rest start warm from the "
+                   "n <= the system's cold_samples, 10000 unless it says (the quadrotor: "
+                   "1000), else a seeded subset of that many); the rest start warm from the "
                    "nearest of them")
     g.add_argument("--per-class", type=int, default=None, metavar="M",
                    help="in the fill and the sweeps, re-solve from at most M neighbours of each "
-                   "expert class, nearest first (0: all; default 2 when a cold subset is used, "
-                   "else 0)")
+                   "expert class, nearest first (0: all; default: the system's per_class, or 2, "
+                   "when a cold subset is used, else 0)")
     g.add_argument("--no-codegen", action="store_true",
                    help="do not compile the NLP functions with gcc (slower)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -111,6 +111,10 @@ class MoE(RegressorMixin, NetworkEstimator):
         batch_size: Minibatch size, or ``"auto"`` (about 32 batches per epoch, in [32, 1024]).
         lr: Adam learning rate (the peak one under ``lr_schedule="cosine"``).
         lr_schedule: ``"constant"`` or ``"cosine"`` (decaying to 0 over ``max_epochs``).
+        joint_experts: Train the regressors together, one batched Adam step for all experts at
+            a time (:meth:`~moe.training.Trainer.regressors_jointly`): per expert the same
+            procedure as one by one, up to float rounding, and many times faster for many
+            small experts. Ignored by ``"random"`` (trained coupled).
         patience: Epochs without held-out progress before a stage stops.
         tol: Relative decrease of the best held-out loss that counts as progress.
         validation_fraction: Share of the samples held out for early stopping.
@@ -148,6 +152,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         "retrain": one_of(RETRAINS),
         "eps": positive_real(),
         "prediction": one_of(PREDICTIONS),
+        "joint_experts": Constraint(lambda v: isinstance(v, bool), "a bool"),
     }
     _json_attributes = (
         "n_features_in_",
@@ -174,6 +179,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         batch_size: int | str = "auto",
         lr: float = 1e-3,
         lr_schedule: str = "constant",
+        joint_experts: bool = False,
         patience: int = 50,
         tol: float = 1e-3,
         validation_fraction: float = 0.2,
@@ -192,6 +198,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         self.batch_size = batch_size
         self.lr = lr
         self.lr_schedule = lr_schedule
+        self.joint_experts = joint_experts
         self.patience = patience
         self.tol = tol
         self.validation_fraction = validation_fraction
@@ -302,12 +309,17 @@ class MoE(RegressorMixin, NetworkEstimator):
         shares = np.bincount(self.labels_, minlength=k) / len(P)
         self.regressors_ = []
         widths = regressor_widths(self.regressor_hidden, shares, P.shape[1], Z.shape[1])
-        for e, hidden in enumerate(widths):
-            rows = self.labels_ == e
-            stage = f"regressor {e + 1}/{k}"
-            module, self.history_[stage] = trainer.regressor(
-                P[rows], Z[rows], held_out[rows], hidden, expert_seeds[e], stage
-            )
+        parts = [
+            (P[self.labels_ == e], Z[self.labels_ == e], held_out[self.labels_ == e], hidden,
+             expert_seeds[e], f"regressor {e + 1}/{k}")
+            for e, hidden in enumerate(widths)
+        ]
+        if self.joint_experts:
+            fitted = trainer.regressors_jointly(parts)
+        else:
+            fitted = [trainer.regressor(*part) for part in parts]
+        for (module, history), part in zip(fitted, parts, strict=True):
+            self.history_[part[5]] = history
             self.regressors_.append(module)
         self._freeze()
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
@@ -12,7 +12,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from moe.networks import Mixture, ScaledMLP
+from moe.networks import LEAKY_SLOPE, Mixture, ScaledMLP
 from moe.scaling import Standardizer
 
 LossFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -60,23 +60,26 @@ class TqdmProgress:
     """A progress callback drawing one tqdm bar per training stage (used when ``verbose``).
 
     The bar shows epochs against the stage's budget, the train and held-out loss, and the
-    held-out accuracy for the classifier. It closes when the stage stops early.
+    held-out accuracy for the classifier. It closes when the stage stops early. Stages that
+    train at once (``joint_experts``) each keep their bar.
     """
 
     def __init__(self) -> None:
-        self._bar = None
+        self._bars: dict[str, tqdm] = {}
 
     def __call__(self, report: EpochReport) -> None:
-        if self._bar is None:
-            self._bar = tqdm(total=report.max_epochs, desc=report.stage, unit="epoch")
+        bar = self._bars.get(report.stage)
+        if bar is None:
+            bar = self._bars[report.stage] = tqdm(total=report.max_epochs, desc=report.stage,
+                                                  unit="epoch")
         postfix = {"train": f"{report.train_loss:.4g}", "val": f"{report.val_loss:.4g}"}
         if report.val_accuracy is not None:
             postfix["acc"] = f"{report.val_accuracy:.3f}"
-        self._bar.set_postfix(postfix, refresh=False)
-        self._bar.update(1)
+        bar.set_postfix(postfix, refresh=False)
+        bar.update(1)
         if report.done:
-            self._bar.close()
-            self._bar = None
+            bar.close()
+            del self._bars[report.stage]
 
 
 def smooth_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -192,6 +195,33 @@ class Trainer:
             history = self._fit(module.net, smooth_l1, X, Y, held_out, generator, stage)
         return module, history
 
+    def regressors_jointly(
+        self,
+        parts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, ...], int, str]],
+    ) -> list[tuple[ScaledMLP, History]]:
+        """Fit several regressors at once: the same as :meth:`regressor` on each
+        ``(P, Z, held_out, hidden, seed, stage)`` of ``parts`` (the same initialisation,
+        shuffles, minibatches, Adam and early stopping per expert), but with one batched step
+        for all experts still training. Hidden layers narrower than the widest are padded with
+        zero units, which get no gradient and stay zero; the results differ from one-by-one
+        training by float rounding only. Every part needs the same number of hidden layers."""
+        modules, generators, data = [], [], []
+        for P, Z, held_out, hidden, seed, _ in parts:
+            in_scaler, out_scaler = Standardizer.fit(P), Standardizer.fit(Z)
+            X, Y = _f32(in_scaler.transform(P)), _f32(out_scaler.transform(Z))
+            with torch_session(seed, self.n_threads) as generator:
+                modules.append(ScaledMLP((P.shape[1], *hidden, Z.shape[1]), in_scaler,
+                                         out_scaler))
+            generators.append(generator)
+            mask = torch.as_tensor(held_out)
+            data.append((X[~mask], Y[~mask], X[mask], Y[mask]))
+        with torch_session(0, self.n_threads):
+            histories = _JointFit(self, [m.net for m in modules], data, generators,
+                                  [part[5] for part in parts]).run()
+        for module in modules:
+            module.eval()
+        return list(zip(modules, histories, strict=True))
+
     def classifier(
         self,
         P: np.ndarray,
@@ -295,3 +325,156 @@ class Trainer:
         module.load_state_dict(best_state)
         module.eval()
         return history
+
+
+def _padded(rows: Sequence[torch.Tensor], length: int) -> torch.Tensor:
+    """Stack ``(n_e, k)`` tensors into ``(E, length, k)``, zero-padded."""
+    out = torch.zeros(len(rows), length, rows[0].shape[1])
+    for e, r in enumerate(rows):
+        out[e, : len(r)] = r
+    return out
+
+
+class _JointFit:
+    """The training loop of :meth:`Trainer._fit` (SmoothL1, Adam, early stopping) run for E
+    MLPs of equal depth at once on stacked, zero-padded weights ``(E, out, in)``. The stacks
+    shrink to the experts still training whenever one stops."""
+
+    def __init__(self, trainer: Trainer, nets: list[nn.Module], data, generators, stages):
+        self.trainer, self.nets, self.generators, self.stages = trainer, nets, generators, stages
+        layers = [list(net.layers) for net in nets]
+        if len({len(ls) for ls in layers}) != 1:
+            raise ValueError("joint training needs experts with equal numbers of hidden layers")
+        E = len(nets)
+        self.params = []  # W_1, b_1, W_2, b_2, ... stacked over the experts
+        for depth in range(len(layers[0])):
+            out = max(ls[depth].out_features for ls in layers)
+            inp = max(ls[depth].in_features for ls in layers)
+            W, b = torch.zeros(E, out, inp), torch.zeros(E, out)
+            for e, ls in enumerate(layers):
+                o, i = ls[depth].weight.shape
+                W[e, :o, :i] = ls[depth].weight.detach()
+                b[e, :o] = ls[depth].bias.detach()
+            self.params += [W.requires_grad_(), b.requires_grad_()]
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self.step = torch.zeros(E)
+        self.n = torch.tensor([len(d[0]) for d in data])
+        self.batch = torch.tensor([trainer.batch_for(int(n)) for n in self.n])
+        # one zero row past the longest set: padding indices point there
+        self.X = _padded([d[0] for d in data], int(self.n.max()) + 1)
+        self.Y = _padded([d[1] for d in data], int(self.n.max()) + 1)
+        self.n_val = torch.tensor([len(d[2]) for d in data])
+        v_max = int(self.n_val.max())
+        self.X_val, self.Y_val = _padded([d[2] for d in data], v_max), _padded(
+            [d[3] for d in data], v_max)
+        self.val_mask = torch.arange(v_max)[None, :] < self.n_val[:, None]
+        self.slots = list(range(E))  # the expert in each row of the stacks
+
+    def _keep(self, experts: list[int]) -> None:
+        """Shrink every stack to the rows of ``experts``."""
+        rows = torch.tensor([self.slots.index(e) for e in experts])
+        self.params = [p.detach()[rows].clone().requires_grad_() for p in self.params]
+        self.exp_avg = [m[rows] for m in self.exp_avg]
+        self.exp_avg_sq = [v[rows] for v in self.exp_avg_sq]
+        for name in ("step", "n", "batch", "X", "Y", "n_val", "X_val", "Y_val", "val_mask"):
+            setattr(self, name, getattr(self, name)[rows])
+        self.slots = list(experts)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        *hidden, last = zip(self.params[::2], self.params[1::2], strict=True)
+        for W, b in hidden:
+            x = nn.functional.leaky_relu(torch.baddbmm(b[:, None], x, W.transpose(1, 2)),
+                                         LEAKY_SLOPE)
+        W, b = last
+        return torch.baddbmm(b[:, None], x, W.transpose(1, 2))
+
+    def _losses(self, x, y, mask, counts) -> torch.Tensor:
+        """Per-row mean SmoothL1 over the samples in ``mask`` ``(E, B)``."""
+        err = nn.functional.smooth_l1_loss(self.forward(x), y, reduction="none", beta=1.0)
+        per = (err * mask[..., None]).sum(dim=(1, 2))
+        return per / (counts.clamp(min=1) * y.shape[2])
+
+    def _epoch_indices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each row's shuffled minibatches as ``(steps, E, B)`` sample indices (padding: the
+        zero row) and their lengths ``(steps, E)``."""
+        E, pad = len(self.slots), self.X.shape[1] - 1
+        steps = int(((self.n + self.batch - 1) // self.batch).max())
+        idx = torch.full((steps, E, int(self.batch.max())), pad, dtype=torch.long)
+        lengths = torch.zeros(steps, E, dtype=torch.long)
+        for r, e in enumerate(self.slots):
+            n, b = int(self.n[r]), int(self.batch[r])
+            k = math.ceil(n / b)
+            order = torch.randperm(n, generator=self.generators[e])
+            rows = torch.full((k * b,), pad, dtype=torch.long)
+            rows[:n] = order
+            idx[:k, r, :b] = rows.view(k, b)
+            lengths[:k, r] = torch.clamp(n - torch.arange(k) * b, max=b)
+        return idx, lengths
+
+    def _adam_step(self, active: torch.Tensor, lr: float) -> None:
+        """torch.optim.Adam's update (default betas and eps) on the ``active`` rows only."""
+        beta1, beta2, eps = 0.9, 0.999, 1e-8
+        self.step += active
+        t = self.step.clamp(min=1)
+        bc1, bc2_sqrt = 1 - beta1**t, (1 - beta2**t).sqrt()
+        with torch.no_grad():
+            for p, m, v in zip(self.params, self.exp_avg, self.exp_avg_sq, strict=True):
+                shape = (len(self.slots),) + (1,) * (p.dim() - 1)
+                a, g = active.view(shape).to(p.dtype), p.grad
+                m.add_(a * (1 - beta1) * (g - m))
+                v.add_(a * (1 - beta2) * (g * g - v))
+                p.sub_(a * (lr / bc1.view(shape)) * m / (v.sqrt() / bc2_sqrt.view(shape) + eps))
+
+    def run(self) -> list[History]:
+        t = self.trainer
+        E = len(self.nets)
+        best_loss = [math.inf] * E
+        best_epoch, last_progress = [0] * E, [0] * E
+        best_state: list[list[torch.Tensor]] = [[] for _ in range(E)]
+        histories: list[History] = [[] for _ in range(E)]
+        for epoch in range(1, t.max_epochs + 1):
+            lr = t.lr if t.lr_schedule != "cosine" else (
+                t.lr * (1 + math.cos(math.pi * (epoch - 1) / t.max_epochs)) / 2)
+            idx, lengths = self._epoch_indices()
+            rows = torch.arange(len(self.slots))[:, None]
+            totals = torch.zeros(len(self.slots))
+            for s in range(len(idx)):
+                counts = lengths[s]
+                mask = torch.arange(idx.shape[2])[None, :] < counts[:, None]
+                for p in self.params:
+                    p.grad = None
+                losses = self._losses(self.X[rows, idx[s]], self.Y[rows, idx[s]], mask, counts)
+                losses.sum().backward()
+                totals += losses.detach() * counts
+                self._adam_step(counts > 0, lr)
+            with torch.no_grad():
+                val = self._losses(self.X_val, self.Y_val, self.val_mask, self.n_val).tolist()
+            train = (totals / self.n.clamp(min=1)).tolist()
+            live = []
+            for r, e in enumerate(self.slots):
+                if epoch == 1 or val[r] < best_loss[e] * (1 - t.tol):  # as _progressed
+                    last_progress[e] = epoch
+                if val[r] < best_loss[e]:
+                    best_loss[e], best_epoch[e] = val[r], epoch
+                    best_state[e] = [p[r].detach().clone() for p in self.params]
+                done = epoch - last_progress[e] >= t.patience or epoch == t.max_epochs
+                report = EpochReport(self.stages[e], epoch, t.max_epochs, train[r], val[r],
+                                     None, best_epoch[e], done, lr)
+                histories[e].append(report.record())
+                if t.progress is not None:
+                    t.progress(report)
+                if not done:
+                    live.append(e)
+            if not live:
+                break
+            if len(live) < len(self.slots):
+                self._keep(live)
+        for e, net in enumerate(self.nets):
+            for layer, W, b in zip(net.layers, best_state[e][::2], best_state[e][1::2],
+                                   strict=True):
+                o, i = layer.weight.shape
+                with torch.no_grad():
+                    layer.weight.copy_(W[:o, :i])
+                    layer.bias.copy_(b[:o])
+        return histories

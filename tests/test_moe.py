@@ -181,6 +181,24 @@ def test_the_coupled_moe_predicts_with_the_blend_it_was_trained_on(data):
     assert not np.allclose(soft.predict(P), custom.predict(P))  # same nets, other prediction
 
 
+def test_joint_expert_training_matches_one_by_one(data):
+    """Experts of different sizes and widths, trained in one batched loop: the same epochs,
+    early stops and predictions as one by one (up to float rounding)."""
+    P, Z, _ = data
+    params = dict(clustering="kmeans", regressor_hidden="scaled:200", max_epochs=60,
+                  patience=5, tol=0.05, random_state=3)
+    alone = MoE(3, **params).fit(P, Z)
+    joint = MoE(3, joint_experts=True, **params).fit(P, Z)
+    widths = {tuple(r.sizes) for r in joint.regressors_}
+    assert len(widths) > 1 and len(set(np.bincount(joint.labels_))) > 1
+    assert {k: len(v) for k, v in joint.history_.items()} == {
+        k: len(v) for k, v in alone.history_.items()}
+    assert any(len(v) < 60 for k, v in joint.history_.items() if k.startswith("regressor"))
+    for a, b in zip(alone.regressors_, joint.regressors_, strict=True):
+        assert a.sizes == b.sizes
+    np.testing.assert_allclose(joint.predict(P), alone.predict(P), atol=1e-4)
+
+
 def test_progress_reports_every_epoch_and_fit_leaves_torch_state_alone(data):
     P, Z, labels = data
     reports: list[EpochReport] = []
