@@ -136,14 +136,20 @@ def test_batched_rollouts_equal_the_env(vehicle):
     assert res.reached[0] and res.steps[0] == 1 and res.success[0]
 
 
-def test_train_resume_evaluate_and_cli(tmp_path):
+def test_train_resume_evaluate_and_cli(tmp_path, monkeypatch):
+    import tempfile
+
     import eval.cli
     from eval.rl import evaluate, latest_checkpoint, read_curve, train
 
+    system_tmp = tmp_path / "system-tmp"
+    system_tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(system_tmp))
     out = tmp_path / "small"
     r = train("small", out=out, steps=2048, progress=False, checkpoint_every=1024,
               hyperparams=TINY)
     assert r.timesteps == 2048 and (out / "model.zip").exists()
+    assert not list(system_tmp.glob("SB3-*"))  # SB3 makes its logger folder there by default
     ck = latest_checkpoint(out)
     assert ck is not None and ck[0] == 1024   # saved at rollout starts: 0, 512, 1024, 1536
     # a kill after the last checkpoint: the final model is gone; training resumes from it

@@ -249,6 +249,7 @@ def train(region: str, *, out: str | os.PathLike, system: str | None = None,
     _require_rl()
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import VecNormalize
 
     from tracking.gym_env import region_bounds
@@ -324,6 +325,8 @@ def train(region: str, *, out: str | os.PathLike, system: str | None = None,
                            "ortho_init": hp["ortho_init"]},
             seed=seed, device="cpu", verbose=0,
         )
+    # no logger of SB3's own: it would make an SB3-<date> folder in the system's temp dir
+    model.set_logger(Logger(folder=None, output_formats=[]))
     cfg["timesteps"] = int(model.num_timesteps)
     _write_json(cfg_path, cfg)
 
