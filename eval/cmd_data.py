@@ -34,9 +34,8 @@ def register(sub) -> None:
     g.add_argument("--max-sweeps", type=int, default=6)
     g.add_argument("--cold-fraction", type=float, default=None,
                    help="share of samples solved from every cold start (default: all when "
-                   "n <= the system's cold_samples, 10000 unless it says (the quadrotor: "
-                   "1000), else a seeded subset of that many); the rest start warm from the "
-                   "nearest of them")
+                   "n <= the system's cold_samples, 10000 unless it says, else a seeded subset "
+                   "of that many); the rest start warm from the nearest of them")
     g.add_argument("--per-class", type=int, default=None, metavar="M",
                    help="in the fill and the sweeps, re-solve from at most M neighbours of each "
                    "expert class, nearest first (0: all; default: the system's per_class, or 2, "

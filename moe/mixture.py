@@ -113,8 +113,9 @@ class MoE(RegressorMixin, NetworkEstimator):
         lr_schedule: ``"constant"`` or ``"cosine"`` (decaying to 0 over ``max_epochs``).
         joint_experts: Train the regressors together, one batched Adam step for all experts at
             a time (:meth:`~moe.training.Trainer.regressors_jointly`): per expert the same
-            procedure as one by one, up to float rounding, and many times faster for many
-            small experts. Ignored by ``"random"`` (trained coupled).
+            procedure as one by one, up to float rounding; it pays when the experts are many
+            and small (the vehicle's k-means 40: 928 s against 1,224 s). Ignored by
+            ``"random"`` (trained coupled).
         patience: Epochs without held-out progress before a stage stops.
         tol: Relative decrease of the best held-out loss that counts as progress.
         validation_fraction: Share of the samples held out for early stopping.
@@ -309,10 +310,10 @@ class MoE(RegressorMixin, NetworkEstimator):
         shares = np.bincount(self.labels_, minlength=k) / len(P)
         self.regressors_ = []
         widths = regressor_widths(self.regressor_hidden, shares, P.shape[1], Z.shape[1])
+        members = [self.labels_ == e for e in range(k)]
         parts = [
-            (P[self.labels_ == e], Z[self.labels_ == e], held_out[self.labels_ == e], hidden,
-             expert_seeds[e], f"regressor {e + 1}/{k}")
-            for e, hidden in enumerate(widths)
+            (P[rows], Z[rows], held_out[rows], hidden, expert_seeds[e], f"regressor {e + 1}/{k}")
+            for e, (rows, hidden) in enumerate(zip(members, widths, strict=True))
         ]
         if self.joint_experts:
             fitted = trainer.regressors_jointly(parts)
