@@ -141,6 +141,20 @@ def _f32(x: np.ndarray) -> torch.Tensor:
     return torch.as_tensor(x, dtype=torch.float32)
 
 
+def _new_regressor(P: np.ndarray, Z: np.ndarray, hidden: tuple[int, ...]):
+    """A regressor with scalers fitted on ``P`` and ``Z``, and its standardised training
+    tensors ``(module, X, Y)``; call it inside the seeded :func:`torch_session`."""
+    in_scaler, out_scaler = Standardizer.fit(P), Standardizer.fit(Z)
+    X, Y = _f32(in_scaler.transform(P)), _f32(out_scaler.transform(Z))
+    return ScaledMLP((P.shape[1], *hidden, Z.shape[1]), in_scaler, out_scaler), X, Y
+
+
+def _split(X: torch.Tensor, Y: torch.Tensor, held_out: np.ndarray):
+    """``(X_train, Y_train, X_val, Y_val)`` by the held-out mask."""
+    mask = torch.as_tensor(held_out)
+    return X[~mask], Y[~mask], X[mask], Y[mask]
+
+
 @dataclass(frozen=True)
 class Trainer:
     """Trains the networks of one estimator with one set of optimisation settings.
@@ -188,10 +202,8 @@ class Trainer:
         stage: str,
     ) -> tuple[ScaledMLP, History]:
         """Fit a regressor ``P (n, d) -> Z (n, m)`` with its own scalers (SmoothL1)."""
-        in_scaler, out_scaler = Standardizer.fit(P), Standardizer.fit(Z)
-        X, Y = _f32(in_scaler.transform(P)), _f32(out_scaler.transform(Z))
         with torch_session(seed, self.n_threads) as generator:
-            module = ScaledMLP((P.shape[1], *hidden, Z.shape[1]), in_scaler, out_scaler)
+            module, X, Y = _new_regressor(P, Z, hidden)
             history = self._fit(module.net, smooth_l1, X, Y, held_out, generator, stage)
         return module, history
 
@@ -207,14 +219,11 @@ class Trainer:
         training by float rounding only. Every part needs the same number of hidden layers."""
         modules, generators, data = [], [], []
         for P, Z, held_out, hidden, seed, _ in parts:
-            in_scaler, out_scaler = Standardizer.fit(P), Standardizer.fit(Z)
-            X, Y = _f32(in_scaler.transform(P)), _f32(out_scaler.transform(Z))
             with torch_session(seed, self.n_threads) as generator:
-                modules.append(ScaledMLP((P.shape[1], *hidden, Z.shape[1]), in_scaler,
-                                         out_scaler))
+                module, X, Y = _new_regressor(P, Z, hidden)
+            modules.append(module)
             generators.append(generator)
-            mask = torch.as_tensor(held_out)
-            data.append((X[~mask], Y[~mask], X[mask], Y[mask]))
+            data.append(_split(X, Y, held_out))
         with torch_session(0, self.n_threads):
             histories = _JointFit(self, [m.net for m in modules], data, generators,
                                   [part[5] for part in parts]).run()
@@ -276,8 +285,7 @@ class Trainer:
         accuracy (ties broken by the loss). Training stops after ``patience`` epochs without
         progress: a higher accuracy, or a loss below ``(1 - tol)`` times the best one.
         """
-        mask = torch.as_tensor(held_out)
-        X_train, Y_train, X_val, Y_val = X[~mask], Y[~mask], X[mask], Y[mask]
+        X_train, Y_train, X_val, Y_val = _split(X, Y, held_out)
         n = len(X_train)
         batch = self.batch_for(n)
         params = [p for p in module.parameters() if p.requires_grad]
@@ -361,9 +369,9 @@ class _JointFit:
         self.step = torch.zeros(E)
         self.n = torch.tensor([len(d[0]) for d in data])
         self.batch = torch.tensor([trainer.batch_for(int(n)) for n in self.n])
-        # one zero row past the longest set: padding indices point there
-        self.X = _padded([d[0] for d in data], int(self.n.max()) + 1)
-        self.Y = _padded([d[1] for d in data], int(self.n.max()) + 1)
+        rows = int(self.n.max()) + 1  # one zero row past the longest set: padding points there
+        self.X = _padded([d[0] for d in data], rows)
+        self.Y = _padded([d[1] for d in data], rows)
         self.n_val = torch.tensor([len(d[2]) for d in data])
         v_max = int(self.n_val.max())
         self.X_val, self.Y_val = _padded([d[2] for d in data], v_max), _padded(
@@ -437,14 +445,15 @@ class _JointFit:
             lr = t.lr if t.lr_schedule != "cosine" else (
                 t.lr * (1 + math.cos(math.pi * (epoch - 1) / t.max_epochs)) / 2)
             idx, lengths = self._epoch_indices()
+            masks = torch.arange(idx.shape[2]) < lengths[..., None]  # (steps, E, B)
             rows = torch.arange(len(self.slots))[:, None]
             totals = torch.zeros(len(self.slots))
             for s in range(len(idx)):
                 counts = lengths[s]
-                mask = torch.arange(idx.shape[2])[None, :] < counts[:, None]
                 for p in self.params:
                     p.grad = None
-                losses = self._losses(self.X[rows, idx[s]], self.Y[rows, idx[s]], mask, counts)
+                losses = self._losses(self.X[rows, idx[s]], self.Y[rows, idx[s]], masks[s],
+                                      counts)
                 losses.sum().backward()
                 totals += losses.detach() * counts
                 self._adam_step(counts > 0, lr)
