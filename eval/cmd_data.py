@@ -7,6 +7,7 @@ import math
 
 from eval import args as args_
 from optimal_control.errors import TrajmoeError
+from optimal_control.system import FILL_MODES
 
 
 def register(sub) -> None:
@@ -40,6 +41,10 @@ def register(sub) -> None:
                    help="in the fill and the sweeps, re-solve from at most M neighbours of each "
                    "expert class, nearest first (0: all; default: the system's per_class, or 2, "
                    "when a cold subset is used, else 0)")
+    g.add_argument("--fill", default=None, choices=FILL_MODES,
+                   help="how the samples outside the cold subset get their first solution: from "
+                   "the nearest cold-solved samples (nearest), or in waves outward from them, "
+                   "each from its nearest samples solved before (waves; default: the system's)")
     g.add_argument("--no-codegen", action="store_true",
                    help="do not compile the NLP functions with gcc (slower)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -66,7 +71,8 @@ def cmd_generate(args) -> int:
         args.system, args.out, split=args.split, n=args.n, seed=args.seed,
         workers=args.workers, backend=args.backend, address=args.address,
         neighbours=args.neighbours, max_sweeps=args.max_sweeps,
-        cold_fraction=args.cold_fraction, per_class=args.per_class, jit=not args.no_codegen,
+        cold_fraction=args.cold_fraction, per_class=args.per_class, fill=args.fill,
+        jit=not args.no_codegen,
         progress=not args.quiet,
     )
     print(format_info(ds.info()))

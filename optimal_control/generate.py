@@ -25,6 +25,7 @@ from optimal_control import solve
 from optimal_control.dataset import DatasetError, atomic_write_json, write_arrays
 from optimal_control.errors import TrajmoeError
 from optimal_control.ocp import COLD_OPTIONS, WARM_OPTIONS
+from optimal_control.system import FILL_MODES
 
 WORK = ".work"
 DEFAULT_PER_CLASS = 2  # candidates per expert class in the fill and sweeps of large sets
@@ -72,7 +73,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
              workers: int | None = 1, backend: str = "local", address: str | None = None,
              neighbours: int = 8, max_sweeps: int = 6, shard_size: int | None = None,
              cold_fraction: float | None = None, fill_neighbours: int = 8,
-             per_class: int | None = None, jit: bool = True, progress: bool = True):
+             per_class: int | None = None, fill: str | None = None, jit: bool = True,
+             progress: bool = True):
     """Generate (or resume, or find complete) the dataset of system ``spec`` into ``out``.
 
     ``cold_fraction``: share of the samples solved from every cold start (default: all when
@@ -81,7 +83,9 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     ``fill_neighbours`` nearest cold-solved samples (all cold starts when none converges), then
     everything is swept. ``per_class``: in the fill and the sweeps, try at most this many of the
     candidate neighbours of each expert class, nearest first (0: all; default
-    ``system.sampling.per_class`` or 2 when only a subset is solved cold, else 0).
+    ``system.sampling.per_class`` or 2 when only a subset is solved cold, else 0). ``fill``:
+    ``"nearest"`` (from the cold-solved samples) or ``"waves"`` (outward from them, each wave
+    from the samples solved before it; default ``system.sampling.fill``).
 
     Returns the loaded Dataset. Raises TrajmoeError for user errors (unknown system, bad
     arguments, a directory that holds something else).
@@ -101,6 +105,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         raise TrajmoeError("--neighbours and --max-sweeps must be >= 0")
     if per_class is not None and per_class < 0:
         raise TrajmoeError(f"--per-class must be >= 0, got {per_class}")
+    if fill is not None and fill not in FILL_MODES:
+        raise TrajmoeError(f"--fill must be one of {', '.join(FILL_MODES)}, got {fill!r}")
     system = get_system(spec)
     backend_obj = make_backend(backend, workers, address)  # validates before anything is written
     P = np.asarray(system.parameters(split, n, seed), dtype=float)
@@ -127,6 +133,9 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     }
     if per_class:  # absent when unlimited (datasets made before the option stay valid)
         config["generator"]["per_class"] = int(per_class)
+    fill = fill or system.sampling.fill
+    if partial and fill != "nearest":  # absent for the original fill, likewise
+        config["generator"]["fill"] = fill
     out = os.fspath(out)
     if not out:
         raise TrajmoeError("--out must not be empty")
@@ -191,13 +200,19 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         library = compile_library(system, on_compile=announce)
     shards = [np.arange(s * shard_size, min(n, (s + 1) * shard_size)) for s in range(n_shards)]
     subset = solve.cold_subset(n, cold_fraction, seed)
-    plan = _Plan(subset, fill_neighbours, partial, per_class)
+    if not partial:
+        wave = np.zeros(n, dtype=np.int64)
+    elif fill == "waves":
+        wave = solve.fill_waves(subset, solve.neighbour_graph(system, P, fill_neighbours))
+    else:
+        wave = np.where(subset, 0, 1)
+    plan = _Plan(wave, fill_neighbours, per_class)
 
     with backend_obj as be:
         state = None
         phase = 0
         sweeps = []
-        fill_summary = None
+        fills = []
         nan_warnings = 0
         while True:
             summary_path = os.path.join(work, f"phase-{phase:02d}.json")
@@ -218,11 +233,10 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
             if kind == "sweep":
                 sweeps.append(summary)
             elif kind == "fill":
-                fill_summary = summary
-            n_sweeps = phase - (1 if partial else 0)
-            if kind == "sweep" and (n_sweeps >= max_sweeps or summary["improved"] == 0):
+                fills.append(summary)
+            if kind == "sweep" and (plan.sweep(phase) >= max_sweeps or summary["improved"] == 0):
                 break
-            if kind != "sweep" and max_sweeps == 0 and (kind == "fill" or not partial):
+            if max_sweeps == 0 and phase == plan.n_fill:
                 break
             phase += 1
         final_dir = os.path.join(work, f"phase-{phase:02d}")
@@ -230,7 +244,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         cold = _load_phase(os.path.join(work, "phase-00"), shards, ("converged",))
         manifest = _finalize(out, system, config, P, shards, state, sweeps, clock, backend,
                              be.workers, library, int(cold["converged"].sum()),
-                             int(subset.sum()), fill_summary, nan_warnings)
+                             int(subset.sum()), fills, nan_warnings)
     shutil.rmtree(work, ignore_errors=True)
     del manifest
     return ds_mod.load_dataset(out, system=system)
@@ -251,16 +265,37 @@ def _lock(work: str, out: str):
 
 
 class _Plan:
-    def __init__(self, subset, fill_k, partial, per_class):
-        self.subset, self.fill_k, self.partial = subset, fill_k, partial
-        self.per_class = per_class
+    """The phases of a run: cold starts (``wave`` 0), the fill waves 1 .. n_fill, then sweeps."""
+
+    def __init__(self, wave, fill_k, per_class):
+        self.wave, self.fill_k, self.per_class = wave, fill_k, per_class
+        self.subset = wave == 0
+        self.n_fill = int(wave.max())
 
     def kind(self, phase: int) -> str:
         if phase == 0:
             return "cold"
-        if phase == 1 and self.partial:
-            return "fill"
-        return "sweep"
+        return "fill" if phase <= self.n_fill else "sweep"
+
+    def sweep(self, phase: int) -> int:
+        return phase - self.n_fill
+
+    def solved_by(self, phase: int) -> np.ndarray:
+        """The samples solved once ``phase`` is done."""
+        return self.wave <= phase
+
+
+def _fill_summary(fills: list[dict]) -> dict | None:
+    """The manifest's ``fill``: the fill phase's summary; of several waves, their totals and
+    the list."""
+    if len(fills) <= 1:
+        return fills[0] if fills else None
+    out = {"phase": [f["phase"] for f in fills], "kind": "fill", "failed": fills[-1]["failed"],
+           "warm_solves_total": fills[-1]["warm_solves_total"]}
+    for key in ("solves_this_session", "session_s", "nan_warnings_this_session"):
+        out[key] = sum(f[key] for f in fills)
+    out["waves"] = fills
+    return out
 
 
 def _same(a: dict, b: dict) -> bool:
@@ -314,8 +349,10 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
     os.makedirs(pdir, exist_ok=True)
     todo = [s for s, rows in enumerate(shards) if not _shard_ok(_shard_path(pdir, s), rows)]
     kind = plan.kind(phase)
-    # the bar counts the samples this phase solves: in a cold phase only the subset
-    counted = plan.subset if kind == "cold" else np.ones(len(P), dtype=bool)
+    solved = plan.solved_by(phase)
+    # the bar counts the samples this phase solves: in a cold phase only the subset, in a fill
+    # wave that wave
+    counted = solved & (plan.wave >= phase) if kind != "sweep" else np.ones(len(P), dtype=bool)
     done_rows = sum(int(counted[shards[s]].sum()) for s in set(range(len(shards))) - set(todo))
     # expert labels of the previous phase's solutions, for the per-class candidate limit
     labels = solve.state_labels(system, prev) if plan.per_class and kind != "cold" else None
@@ -325,19 +362,22 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
                 rows = shards[s]
                 yield {"phase": 0, "kind": "cold", "spec": spec, "library": library,
                        "indices": rows, "P": P[rows], "solve_mask": plan.subset[rows]}
-        desc = "cold starts" if not plan.partial else (
-            f"cold starts (a subset of {len(P)})")
+        desc = "cold starts" if plan.n_fill == 0 else f"cold starts (a subset of {len(P)})"
     elif kind == "fill":
+        source, targets = plan.wave < phase, plan.wave == phase
+
         def tasks():
             for s in todo:
                 rows = shards[s]
                 yield {"phase": phase, "kind": "fill", "spec": spec, "library": library,
                        "indices": rows, "P": P[rows],
                        "state": {key: prev[key][rows] for key in STATE_KEYS},
-                       "fill_mask": ~plan.subset[rows],
-                       "candidates": solve.fill_candidates(system, P, plan.subset, prev, rows,
-                                                           plan.fill_k, labels, plan.per_class)}
-        desc = "fill from cold neighbours"
+                       "fill_mask": targets[rows],
+                       "candidates": solve.fill_candidates(system, P, source, targets, prev,
+                                                           rows, plan.fill_k, labels,
+                                                           plan.per_class)}
+        desc = ("fill from cold neighbours" if plan.n_fill == 1
+                else f"fill wave {phase}/{plan.n_fill}")
     else:
         nbrs = solve.neighbour_graph(system, P, k)
 
@@ -348,7 +388,7 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
                        "P": P[rows], "state": {key: prev[key][rows] for key in STATE_KEYS},
                        "candidates": solve.sweep_candidates(prev, nbrs, rows, labels,
                                                             plan.per_class)}
-        desc = f"sweep {phase - (1 if plan.partial else 0)}"
+        desc = f"sweep {plan.sweep(phase)}"
     bar = _Progress(progress, int(counted.sum()), desc, initial=done_rows)
     failed = improved = solves = nan_warnings = 0
     t0 = time.time()
@@ -358,10 +398,7 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
         cols = {"index": res["index"], **{key: res[key] for key in STATE_KEYS}}
         write_arrays(_shard_path(pdir, s), cols)
         clock.save()
-        if kind == "cold":
-            failed += int((~res["converged"] & plan.subset[res["index"]]).sum())
-        else:
-            failed += int((~res["converged"]).sum())
+        failed += int((~res["converged"] & solved[res["index"]]).sum())
         if kind == "sweep":
             improved += int(res["changed"].sum())
         if phase > 0:
@@ -373,7 +410,7 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
     bar.close()
     # counts over the whole phase (also the shards done in an earlier session)
     st = _load_phase(pdir, shards, ("converged", "changed", "n_warm"))
-    unsolved = ~st["converged"] & (plan.subset if kind == "cold" else True)
+    unsolved = ~st["converged"] & solved
     summary = {"phase": phase, "kind": kind, "failed": int(unsolved.sum()),
                "improved": int(st["changed"].sum()) if kind == "sweep" else None,
                "solves_this_session": solves, "session_s": time.time() - t0,
@@ -381,7 +418,7 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
     if phase > 0:
         summary["warm_solves_total"] = int(st["n_warm"].sum())
     if kind == "sweep":
-        summary["sweep"] = phase - (1 if plan.partial else 0)
+        summary["sweep"] = plan.sweep(phase)
     return summary
 
 
@@ -390,7 +427,7 @@ def _plain(opts: dict) -> dict:
 
 
 def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, workers, library,
-              cold_converged, cold_samples, fill_summary, nan_warnings):
+              cold_converged, cold_samples, fills, nan_warnings):
     conv = state["converged"].astype(bool)
     Z = state["z"]
     labels = np.full(len(P), -1, dtype=np.int64)
@@ -442,9 +479,9 @@ def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, wor
             # completed each phase)
             "nan_warnings": nan_warnings,
         },
-        "phases": ["cold"] + (["fill"] if fill_summary is not None else [])
+        "phases": ["cold"] + ["fill"] * len(fills)
         + ["sweep"] * len(sweeps),
-        "fill": fill_summary,
+        "fill": _fill_summary(fills),
         "sweeps": sweeps,
         "shards": entries,
         "solver_options": {"cold": _plain({**COLD_OPTIONS, **system.ocp.ipopt_options}),

@@ -11,12 +11,15 @@ when one improves nothing (a fixed point: no neighbour's solution is cheaper) or
 ``max_sweeps``.
 
 Large sets solve only a seeded subset cold, then "fill" every other sample warm from its nearest
-cold-solved samples. With ``per_class`` = m > 0 the fill and the sweeps try only the m nearest
-candidates of each expert class (``System.labels``): neighbours of one class mostly lead to the
-same local optimum. On the vehicle's 120,009 samples, the nearest one of its class found 1355 of
-the 1432 improvements of a first sweep over all 8 neighbours, at 1.2 instead of 8 solves per
-sample; with m = 2 the whole set took 580,218 warm solves instead of 1,412,738, and the two
-results differ on 51 samples (the exhaustive one cheaper on 36).
+cold-solved samples, or (``Sampling.fill = "waves"``) in waves outward from the subset, each wave
+from its nearest samples solved in the waves before, so that every warm start comes from near (a
+sample joins the first wave in which one of its nearest neighbours is solved). With ``per_class`` =
+m > 0 the fill and the sweeps try only the m nearest candidates of each expert class
+(``System.labels``): neighbours of one class mostly lead to the same local optimum. On the
+vehicle's 120,009 samples, the nearest one of its class found 1355 of the 1432 improvements of a
+first sweep over all 8 neighbours, at 1.2 instead of 8 solves per sample; with m = 2 the whole set
+took 580,218 warm solves instead of 1,412,738, and the two results differ on 51 samples (the
+exhaustive one cheaper on 36).
 
 Work is split into shards of consecutive sample indices; a task is (phase, shard) and is
 self-contained (it carries the parameters and the neighbour solutions it needs), so the same task
@@ -250,21 +253,35 @@ def cold_subset(n: int, fraction: float, seed: int) -> np.ndarray:
     return mask
 
 
-def fill_candidates(system: System, P: np.ndarray, subset: np.ndarray, state: dict,
-                    rows: np.ndarray, k: int, labels=None, per_class: int = 0) -> dict:
-    """For samples ``rows`` outside ``subset``: their k nearest subset samples that converged
-    (at most ``per_class`` of each label when per_class > 0)."""
+def fill_waves(subset: np.ndarray, nbrs: np.ndarray) -> np.ndarray:
+    """Wave of every sample when filling outward from ``subset`` (wave 0) over the neighbour
+    graph ``nbrs``: a sample joins wave w when one of its neighbours is in an earlier wave;
+    samples the graph never reaches form the last wave."""
+    wave = np.where(subset, 0, -1)
+    w = 0
+    while (wave < 0).any():
+        w += 1
+        reached = (wave < 0) & ((wave[nbrs] >= 0) & (wave[nbrs] < w)).any(axis=1)
+        wave[reached if reached.any() else wave < 0] = w
+    return wave
+
+
+def fill_candidates(system: System, P: np.ndarray, source: np.ndarray, targets: np.ndarray,
+                    state: dict, rows: np.ndarray, k: int, labels=None,
+                    per_class: int = 0) -> dict:
+    """For the samples ``rows`` in ``targets``: their k nearest samples in ``source`` that
+    converged (at most ``per_class`` of each label when per_class > 0)."""
     from scipy.spatial import cKDTree
 
     lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
     scale = np.where(hi > lo, hi - lo, 1.0)
-    src = np.flatnonzero(subset & state["converged"])
+    src = np.flatnonzero(source & state["converged"])
     pos, nb = [], []
     if len(src):
         tree = cKDTree((P[src] - lo) / scale)
         kk = min(k, len(src))
         for p, i in enumerate(rows):
-            if subset[i]:
+            if not targets[i]:
                 continue
             d, j = tree.query((P[i] - lo) / scale, k=kk)
             d, j = np.atleast_1d(d), np.atleast_1d(j)

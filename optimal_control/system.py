@@ -117,6 +117,9 @@ def straight_line_guess(x0, goal: Goal, guess: str, n_knots: int, *, nu: int, tf
     return x0 + s * (target - x0), np.zeros((n_knots - 1, nu)), tf
 
 
+FILL_MODES = ("nearest", "waves")
+
+
 @dataclass(frozen=True)
 class Sampling:
     """Where initial states (the OCP parameters) come from.
@@ -130,6 +133,9 @@ class Sampling:
     A system with many cold starts per sample may lower it (the audit checks the result).
     ``per_class``: in that fill and the sweeps, how many candidate neighbours of each expert
     class a sample is re-solved from (None: the generator's default, 2).
+    ``fill``: ``"nearest"`` fills every other sample from its nearest cold-solved samples;
+    ``"waves"`` fills outward from the cold subset, wave by wave (a sample joins the first wave
+    in which one of its nearest neighbours is solved), so every warm start comes from near.
     """
 
     lower: tuple[float, ...]
@@ -139,6 +145,7 @@ class Sampling:
     grid_steps: tuple[float, ...] | None = None
     cold_samples: int = 10_000
     per_class: int | None = None
+    fill: str = "nearest"
 
     def grid(self) -> Array:
         axes = [
@@ -830,6 +837,8 @@ def _check_system(s: System) -> None:
         fail("sampling.cold_samples", f"must be an int >= 1, got {sm.cold_samples!r}")
     if sm.per_class is not None and not (isinstance(sm.per_class, int) and sm.per_class >= 0):
         fail("sampling.per_class", f"must be None or an int >= 0, got {sm.per_class!r}")
+    if sm.fill not in FILL_MODES:
+        fail("sampling.fill", f"must be one of {', '.join(FILL_MODES)}, got {sm.fill!r}")
     if sm.grid_steps is not None and (
         len(sm.grid_steps) != nx or any(st <= 0 for st in sm.grid_steps)
     ):

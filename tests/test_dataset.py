@@ -201,6 +201,32 @@ def test_cold_subset_then_fill_is_deterministic_and_converges(tmp_path):
     assert info["cold_samples"] == 10 and info["best_from_fill"] > 0
 
 
+def test_fill_in_waves_starts_each_warm_solve_from_nearer(tmp_path):
+    kw = dict(split="validation", n=60, seed=4, shard_size=8, cold_fraction=0.1, max_sweeps=0,
+              progress=False)
+    waves = generate("pendulum", tmp_path / "w1", fill="waves", workers=1, **kw)
+    assert _shard_digests(waves) == _shard_digests(
+        generate("pendulum", tmp_path / "w2", fill="waves", workers=2, **kw))
+    nearest = generate("pendulum", tmp_path / "n", workers=1, **kw)
+    assert waves.converged.all() and waves.manifest["generator"]["fill"] == "waves"
+    assert "fill" not in nearest.manifest["generator"]
+    phases = waves.manifest["phases"]
+    n_fill = phases.count("fill")
+    assert n_fill >= 2 and len(waves.manifest["fill"]["waves"]) == n_fill
+    phase, src = waves.meta["source_phase"], waves.meta["source_neighbour"]
+    filled = np.flatnonzero(src >= 0)
+    assert len(filled) > 0
+    assert np.all(phase[src[filled]] < phase[filled])  # from a sample of an earlier wave
+
+    def mean_distance(ds):
+        lo, hi = (np.asarray(b) for b in (ds.system.sampling.lower, ds.system.sampling.upper))
+        i = np.flatnonzero(ds.meta["source_neighbour"] >= 0)
+        d = (ds.P[i] - ds.P[ds.meta["source_neighbour"][i]]) / (hi - lo)
+        return np.linalg.norm(d, axis=1).mean()
+
+    assert mean_distance(waves) < 0.8 * mean_distance(nearest)
+
+
 def test_per_class_limit_saves_solves_and_stays_optimal(tmp_path):
     from optimal_control.solve import audit
 

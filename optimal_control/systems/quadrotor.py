@@ -264,10 +264,12 @@ def make_system() -> System:
             upper=(4.0, -5.0, 2.2, 0.5, 0.5, 0.3, 0, 0, 0, 0, 0, 0),
             train_n=20_000,
             validation_n=2_000,
-            # six cold starts each on 1,000 samples, the rest filled warm from the nearest
-            # neighbour of each class, then swept (the audit checks it)
+            # six cold starts each on 1,000 samples, the rest filled warm in waves outward from
+            # them (from the nearest solved neighbour of each class), then swept (the audit
+            # checks it)
             cold_samples=1_000,
             per_class=1,
+            fill="waves",
         ),
         mujoco=MujocoMap(_to_mujoco, _from_mujoco, _ctrl, _state_rate),
         validation=Validation(openloop_horizon=2.0),
