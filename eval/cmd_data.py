@@ -32,7 +32,9 @@ def register(sub) -> None:
                    help="Ray cluster address (with --backend ray; default: start a local one)")
     g.add_argument("--neighbours", type=int, default=8,
                    help="neighbours each sample is re-solved from in a sweep (default 8)")
-    g.add_argument("--max-sweeps", type=int, default=6)
+    g.add_argument("--max-sweeps", type=int, default=None,
+                   help="at most this many neighbour sweeps (default: the system's, 6 unless it "
+                   "says)")
     g.add_argument("--cold-fraction", type=float, default=None,
                    help="share of samples solved from every cold start (default: all when "
                    "n <= the system's cold_samples, 10000 unless it says, else a seeded subset "

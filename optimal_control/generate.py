@@ -71,7 +71,7 @@ class _Progress:
 
 def generate(spec: str, out: str, *, split: str = "train", n: int | None = None, seed: int = 0,
              workers: int | None = 1, backend: str = "local", address: str | None = None,
-             neighbours: int = 8, max_sweeps: int = 6, shard_size: int | None = None,
+             neighbours: int = 8, max_sweeps: int | None = None, shard_size: int | None = None,
              cold_fraction: float | None = None, fill_neighbours: int = 8,
              per_class: int | None = None, fill: str | None = None, jit: bool = True,
              progress: bool = True):
@@ -85,7 +85,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     candidate neighbours of each expert class, nearest first (0: all; default
     ``system.sampling.per_class`` or 2 when only a subset is solved cold, else 0). ``fill``:
     ``"nearest"`` (from the cold-solved samples) or ``"waves"`` (outward from them, each wave
-    from the samples solved before it; default ``system.sampling.fill``).
+    from the samples solved before it; default ``system.sampling.fill``). ``max_sweeps``:
+    default ``system.sampling.max_sweeps``.
 
     Returns the loaded Dataset. Raises TrajmoeError for user errors (unknown system, bad
     arguments, a directory that holds something else).
@@ -101,7 +102,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         workers = 1 if backend == "local" else 0
     elif workers < 1:
         raise TrajmoeError(f"--workers must be >= 1, got {workers}")
-    if neighbours < 0 or max_sweeps < 0:
+    if neighbours < 0 or (max_sweeps is not None and max_sweeps < 0):
         raise TrajmoeError("--neighbours and --max-sweeps must be >= 0")
     if per_class is not None and per_class < 0:
         raise TrajmoeError(f"--per-class must be >= 0, got {per_class}")
@@ -109,6 +110,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         raise TrajmoeError(f"--fill must be one of {', '.join(FILL_MODES)}, got {fill!r}")
     system = get_system(spec)
     backend_obj = make_backend(backend, workers, address)  # validates before anything is written
+    if max_sweeps is None:
+        max_sweeps = system.sampling.max_sweeps
     P = np.asarray(system.parameters(split, n, seed), dtype=float)
     n = len(P)
     shard_size = int(shard_size or default_shard_size(n))

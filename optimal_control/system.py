@@ -136,6 +136,8 @@ class Sampling:
     ``fill``: ``"nearest"`` fills every other sample from its nearest cold-solved samples;
     ``"waves"`` fills outward from the cold subset, wave by wave (a sample joins the first wave
     in which one of its nearest neighbours is solved), so every warm start comes from near.
+    ``max_sweeps``: the generator's cap on neighbour sweeps (they stop earlier when one
+    improves nothing).
     """
 
     lower: tuple[float, ...]
@@ -146,6 +148,7 @@ class Sampling:
     cold_samples: int = 10_000
     per_class: int | None = None
     fill: str = "nearest"
+    max_sweeps: int = 6
 
     def grid(self) -> Array:
         axes = [
@@ -837,6 +840,8 @@ def _check_system(s: System) -> None:
         fail("sampling.cold_samples", f"must be an int >= 1, got {sm.cold_samples!r}")
     if sm.per_class is not None and not (isinstance(sm.per_class, int) and sm.per_class >= 0):
         fail("sampling.per_class", f"must be None or an int >= 0, got {sm.per_class!r}")
+    if not (isinstance(sm.max_sweeps, int) and sm.max_sweeps >= 0):
+        fail("sampling.max_sweeps", f"must be an int >= 0, got {sm.max_sweeps!r}")
     if sm.fill not in FILL_MODES:
         fail("sampling.fill", f"must be one of {', '.join(FILL_MODES)}, got {sm.fill!r}")
     if sm.grid_steps is not None and (

@@ -270,6 +270,7 @@ def make_system() -> System:
             cold_samples=1_000,
             per_class=1,
             fill="waves",
+            max_sweeps=30,
         ),
         mujoco=MujocoMap(_to_mujoco, _from_mujoco, _ctrl, _state_rate),
         validation=Validation(openloop_horizon=2.0),
