@@ -197,8 +197,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
 
         def announce():
             if progress:
-                print(f"compiling the NLP of {system.name!r} with gcc (about a minute, once per "
-                      "machine)…", file=sys.stderr, flush=True)
+                print(f"compiling the NLP of {system.name!r} with gcc (up to a few minutes, "
+                      "once per machine)…", file=sys.stderr, flush=True)
 
         library = compile_library(system, on_compile=announce)
     shards = [np.arange(s * shard_size, min(n, (s + 1) * shard_size)) for s in range(n_shards)]

@@ -41,14 +41,21 @@ def test_pendulum_rrd_read_back(tmp_path, pend_results):
     assert os.path.exists(path) and not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
     ent, blueprints = _read(path)
     assert len(blueprints) == 1
-    origins = set()
+    bp: dict = {}
     reader = rr.chunk.RrdReader(path)
     for chunk in reader.store(store=blueprints[0]).stream():
         batch = chunk.to_record_batch()
-        if "ViewBlueprint:space_origin" in batch.schema.names:
-            origins.update(v[0] for v in batch.column("ViewBlueprint:space_origin").to_pylist())
+        for name in batch.schema.names:
+            bp.setdefault(name, []).extend(v for v in batch.column(name).to_pylist() if v)
+    origins = {v[0] for v in bp["ViewBlueprint:space_origin"]}
     assert {"/rollouts/000/world", "/rollouts/000/plots/theta", "/summary"} <= origins
+    # opens on the rollouts' timeline (on the default log_time every plot would be empty)
+    assert [v[0] for v in bp["TimePanelBlueprint:timeline"]] == ["time"]
     base = "/rollouts/000"
+    # the first 3D view looks at where the first rollout ends (where the time cursor opens)
+    end = np.ravel(ent[f"{base}/world/tracked_point"]["Points3D:positions"][-1])
+    targets = np.array([np.ravel(v) for v in bp["EyeControls3D:look_target"]])
+    assert len(targets) == 2 and np.abs(targets - end).max(axis=1).min() < 1e-6
     n = int(res.steps[0]) + 1
     # 3D bodies: geometry (static) and poses over time
     assert "Capsules3D:lengths" in ent[f"{base}/world/pole/rod"]

@@ -19,7 +19,8 @@ Entity tree, one subtree per rollout (``<id>`` = the rollout's index, or a label
 The timeline is ``time`` (a duration, seconds from the rollout's start, at the control rate).
 The tracked point is the centre of mass of the heaviest body. Bulk data goes through
 ``send_columns``; a blueprint (3D view of the first rollout, paths of all, state/control/error
-plots of the first, the outcome texts) is the file's default layout.
+plots of the first, the outcome texts, on the ``time`` timeline, the cameras framed on the paths)
+is the file's default layout.
 """
 
 from __future__ import annotations
@@ -135,13 +136,48 @@ def body_poses(system: System, model, states: np.ndarray, controls: np.ndarray):
 MAX_PATHS_IN_VIEW = 500
 
 
-def blueprint(system: System, labels: Sequence[str]):
+# the cameras look along this direction (from behind, -y, and above)
+VIEW_DIRECTION = np.array([-0.35, -1.0, 0.8]) / np.linalg.norm([-0.35, -1.0, 0.8])
+
+
+def _eye(points, min_distance: float):
+    """A camera on ``points``' bounding box, from ``VIEW_DIRECTION``."""
+    import rerun.blueprint as rrb
+
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    target = (lo + hi) / 2
+    distance = max(1.1 * float(np.linalg.norm(hi - lo)), min_distance)
+    return rrb.EyeControls3D(position=target + distance * VIEW_DIRECTION, look_target=target,
+                             eye_up=[0.0, 0.0, 1.0])
+
+
+def body_extent(model, b: int) -> float:
+    """Radius of body b's geoms about the body's origin (m; 0 without geoms)."""
+    g = np.flatnonzero(model.geom_bodyid == b)
+    return float((np.linalg.norm(model.geom_pos[g], axis=1) + model.geom_rbound[g]).max()) \
+        if len(g) else 0.0
+
+
+def cameras(model, tracked: int, paths: Sequence[np.ndarray]):
+    """Cameras of the two 3D views: on the end of the first path (the time cursor opens at the
+    end), 10 body sizes away, and on every path's bounding box (not the floor's: that one is
+    often far larger and leaves the vehicle a speck); None without a path."""
+    paths = [q for q in paths if len(q)]
+    if not paths:
+        return None
+    near = 10 * max(body_extent(model, tracked), 0.05)
+    return {"rollout": _eye(paths[0][-1:], near), "paths": _eye(np.concatenate(paths), near)}
+
+
+def blueprint(system: System, labels: Sequence[str], eyes: dict | None = None):
     """The default layout: 3D view and plots of the first rollout, the paths of all (up to
-    ``MAX_PATHS_IN_VIEW``), the outcome texts."""
+    ``MAX_PATHS_IN_VIEW``), the outcome texts; the timeline ``time``. ``eyes``: the cameras of
+    the two 3D views (``cameras``; default: the viewer's)."""
     import rerun.blueprint as rrb
 
     if not labels:
         return rrb.Blueprint(rrb.TextDocumentView(origin="/summary", name="summary"))
+    eyes = eyes or {}
     first = labels[0]
     base = f"/rollouts/{first}"
     plots = [rrb.TimeSeriesView(origin=f"{base}/plots/{name}", name=name)
@@ -155,9 +191,10 @@ def blueprint(system: System, labels: Sequence[str]):
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(origin=f"{base}/world", name=f"rollout {first}"),
+                rrb.Spatial3DView(origin=f"{base}/world", name=f"rollout {first}",
+                                  eye_controls=eyes.get("rollout")),
                 rrb.Spatial3DView(origin="/rollouts", name="paths (blue: reference)",
-                                  contents=paths),
+                                  contents=paths, eye_controls=eyes.get("paths")),
             ),
             rrb.Grid(*plots),
             rrb.Tabs(
@@ -166,6 +203,7 @@ def blueprint(system: System, labels: Sequence[str]):
             ),
             column_shares=[2, 3, 1.5],
         ),
+        rrb.TimePanel(timeline=TIMELINE),
         collapse_panels=False,
     )
 
@@ -221,9 +259,12 @@ def log_rollouts(path: str | os.PathLike, system: System, results: RolloutResult
     tmp = f"{path}.tmp-{os.getpid()}"
     rec = rr.RecordingStream(application_id,
                              recording_id=recording_id or f"trajmoe-{os.path.basename(path)}")
-    rec.save(tmp, default_blueprint=blueprint(system, labels))
+    tracked = tracked_body(model)
+    poses = [_rollout_poses(system, model, sel, i) for i in range(len(sel))]
+    eyes = cameras(model, tracked, [p[2][:, tracked] for p in poses[:MAX_PATHS_IN_VIEW] if p])
+    rec.save(tmp, default_blueprint=blueprint(system, labels, eyes))
     try:
-        _log_all(rec, system, model, sel, labels)
+        _log_all(rec, system, model, sel, labels, poses, tracked)
         rec.flush()
         rec.disconnect()
     except BaseException:
@@ -235,7 +276,34 @@ def log_rollouts(path: str | os.PathLike, system: System, results: RolloutResult
     return path
 
 
-def _log_all(rec, system, model, res: RolloutResults, labels):
+def tracked_body(model) -> int:
+    """The body whose centre of mass the paths follow: the heaviest."""
+    return int(np.argmax(model.body_mass[1:]) + 1) if model.nbody > 1 else 0
+
+
+def _body_names(model) -> list[str]:
+    import mujoco
+    import rerun as rr
+
+    return [rr.escape_entity_path_part(_name(model, mujoco.mjtObj.mjOBJ_BODY, b, "body"))
+            for b in range(model.nbody)]
+
+
+def _rollout_poses(system, model, res: RolloutResults, i: int):
+    """(xpos, xquat, xipos) along rollout i's simulated states and the bodies' centres of mass
+    along its reference (None without one); None when nothing was simulated."""
+    n_act = int(np.isfinite(res.states[i]).all(axis=1).sum())
+    if n_act == 0:
+        return None
+    xpos, xquat, xipos = body_poses(system, model, res.states[i, :n_act],
+                                    res.controls[i, : max(n_act - 1, 0)])
+    n_ref = int(np.isfinite(res.ref_states[i]).all(axis=1).sum())
+    ripos = body_poses(system, model, res.ref_states[i, :n_ref],
+                       res.ref_controls[i, : max(n_ref - 1, 0)])[2] if n_ref else None
+    return xpos, xquat, xipos, ripos
+
+
+def _log_all(rec, system, model, res: RolloutResults, labels, poses, tracked):
     import mujoco
     import rerun as rr
 
@@ -247,9 +315,7 @@ def _log_all(rec, system, model, res: RolloutResults, labels):
             static=True)
 
     bodies = list(range(1, model.nbody))
-    tracked = int(np.argmax(model.body_mass[1:]) + 1) if model.nbody > 1 else 0
-    body_names = [rr.escape_entity_path_part(_name(model, mujoco.mjtObj.mjOBJ_BODY, b, "body"))
-                  for b in range(model.nbody)]
+    body_names = _body_names(model)
     geoms_of = {b: [] for b in range(model.nbody)}
     for g in range(model.ngeom):
         geoms_of[int(model.geom_bodyid[g])].append(g)
@@ -285,14 +351,12 @@ def _log_all(rec, system, model, res: RolloutResults, labels):
                     else f"{base}/world/{body_names[b]}/{gname}"
                 rec.log(where, arch, static=True)
 
-        n_act = int(np.isfinite(res.states[i]).all(axis=1).sum())
-        n_ref = int(np.isfinite(res.ref_states[i]).all(axis=1).sum())
-        if n_act == 0:
+        if poses[i] is None:
             continue
+        xpos, xquat, xipos, ripos = poses[i]
+        n_act, n_ref = len(xpos), 0 if ripos is None else len(ripos)
         t = res.time[:n_act]
         xs = res.states[i, :n_act]
-        us = res.controls[i, : max(n_act - 1, 0)]
-        xpos, xquat, xipos = body_poses(system, model, xs, us)
         times = [rr.TimeColumn(TIMELINE, duration=_time(t))]
         for b in bodies:
             rec.send_columns(
@@ -306,9 +370,6 @@ def _log_all(rec, system, model, res: RolloutResults, labels):
                                                              else [230, 60, 40]]),
                 static=True)
         if n_ref:
-            xr = res.ref_states[i, :n_ref]
-            ur = res.ref_controls[i, : max(n_ref - 1, 0)]
-            _, _, ripos = body_poses(system, model, xr, ur)
             rec.log(f"{base}/world/reference_path",
                     rr.LineStrips3D([ripos[:, tracked]], colors=[[90, 140, 255]]), static=True)
 
