@@ -287,6 +287,20 @@ class _Plan:
         """The samples solved once ``phase`` is done."""
         return self.wave <= phase
 
+    def fill_starts(self, system, P, state, labels) -> dict[int, set[int]]:
+        """{sample: the neighbours its fill wave solved it from}, recomputed from the state
+        after the fill: a wave changes only its own samples, so every wave's sources (their
+        solutions and labels) are still those it saw."""
+        seen: dict[int, set[int]] = {}
+        for w in range(1, self.n_fill + 1):
+            rows = np.flatnonzero(self.wave == w)
+            pos, nb = solve.fill_pairs(system, P, self.wave < w, self.wave == w,
+                                       state["converged"], rows, self.fill_k, labels,
+                                       self.per_class)
+            for p, j in zip(pos, nb, strict=True):
+                seen.setdefault(int(rows[p]), set()).add(int(j))
+        return seen
+
 
 def _fill_summary(fills: list[dict]) -> dict | None:
     """The manifest's ``fill``: the fill phase's summary; of several waves, their totals and
@@ -383,6 +397,8 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
                 else f"fill wave {phase}/{plan.n_fill}")
     else:
         nbrs = solve.neighbour_graph(system, P, k)
+        # the first sweep skips the starts the fill already solved from (unchanged since)
+        seen = plan.fill_starts(system, P, prev, labels) if plan.sweep(phase) == 1 else None
 
         def tasks():
             for s in todo:
@@ -390,7 +406,7 @@ def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock
                 yield {"phase": phase, "spec": spec, "library": library, "indices": rows,
                        "P": P[rows], "state": {key: prev[key][rows] for key in STATE_KEYS},
                        "candidates": solve.sweep_candidates(prev, nbrs, rows, labels,
-                                                            plan.per_class)}
+                                                            plan.per_class, seen)}
         desc = f"sweep {plan.sweep(phase)}"
     bar = _Progress(progress, int(counted.sum()), desc, initial=done_rows)
     failed = improved = solves = nan_warnings = 0

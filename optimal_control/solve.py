@@ -271,11 +271,19 @@ def fill_candidates(system: System, P: np.ndarray, source: np.ndarray, targets: 
                     per_class: int = 0) -> dict:
     """For the samples ``rows`` in ``targets``: their k nearest samples in ``source`` that
     converged (at most ``per_class`` of each label when per_class > 0)."""
+    return _gather(state, *fill_pairs(system, P, source, targets, state["converged"], rows, k,
+                                      labels, per_class))
+
+
+def fill_pairs(system: System, P: np.ndarray, source: np.ndarray, targets: np.ndarray,
+               converged: np.ndarray, rows: np.ndarray, k: int, labels=None,
+               per_class: int = 0) -> tuple[list[int], list[int]]:
+    """``fill_candidates`` as (positions in ``rows``, neighbour indices)."""
     from scipy.spatial import cKDTree
 
     lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
     scale = np.where(hi > lo, hi - lo, 1.0)
-    src = np.flatnonzero(source & state["converged"])
+    src = np.flatnonzero(source & converged)
     pos, nb = [], []
     if len(src):
         tree = cKDTree((P[src] - lo) / scale)
@@ -289,7 +297,7 @@ def fill_candidates(system: System, P: np.ndarray, source: np.ndarray, targets: 
             for jj in _limit_per_class([jj for _, jj in order], labels, per_class):
                 pos.append(p)
                 nb.append(int(jj))
-    return _gather(state, pos, nb)
+    return pos, nb
 
 
 def _limit_per_class(neighbours, labels, per_class: int):
@@ -319,15 +327,19 @@ def _gather(state: dict, pos, nb) -> dict:
 
 
 def sweep_candidates(state: dict, nbrs: np.ndarray, rows: np.ndarray, labels=None,
-                     per_class: int = 0) -> dict:
+                     per_class: int = 0, seen=None) -> dict:
     """Candidates of a sweep for samples ``rows``: neighbours (nearest first) that converged and
-    changed, at most ``per_class`` of each label when per_class > 0."""
+    changed, at most ``per_class`` of each label when per_class > 0. ``seen``: {sample: the
+    neighbours whose current solutions it was already solved from}; those are dropped (after
+    the per-class choice, which they still count in): the same start gives the same result."""
     pos, nb = [], []
     for p, i in enumerate(rows):
         live = [int(j) for j in nbrs[i] if state["changed"][j] and state["converged"][j]]
+        done = seen.get(int(i), ()) if seen else ()
         for j in _limit_per_class(live, labels, per_class):
-            pos.append(p)
-            nb.append(j)
+            if j not in done:
+                pos.append(p)
+                nb.append(j)
     return _gather(state, pos, nb)
 
 

@@ -227,6 +227,21 @@ def test_fill_in_waves_starts_each_warm_solve_from_nearer(tmp_path):
     assert mean_distance(waves) < 0.8 * mean_distance(nearest)
 
 
+def test_first_sweep_skips_the_fills_starts_and_finds_the_same(tmp_path, monkeypatch):
+    from optimal_control import generate as gen_mod
+
+    kw = dict(split="validation", n=48, seed=5, shard_size=8, cold_fraction=0.15, fill="waves",
+              workers=1, progress=False)
+    skip = generate("pendulum", tmp_path / "skip", **kw)
+    monkeypatch.setattr(gen_mod._Plan, "fill_starts", lambda self, *a: {})
+    every = generate("pendulum", tmp_path / "every", **kw)
+    for key in ("z", "cost", "label", "source_phase", "source_neighbour"):
+        np.testing.assert_array_equal(skip.meta[key] if key != "z" else skip.Z,
+                                      every.meta[key] if key != "z" else every.Z)
+    first = [m["sweeps"][0]["solves_this_session"] for m in (skip.manifest, every.manifest)]
+    assert 0 < first[0] < first[1]
+
+
 def test_per_class_limit_saves_solves_and_stays_optimal(tmp_path):
     from optimal_control.solve import audit
 

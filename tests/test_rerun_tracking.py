@@ -46,7 +46,8 @@ def test_pendulum_rrd_read_back(tmp_path, pend_results):
     for chunk in reader.store(store=blueprints[0]).stream():
         batch = chunk.to_record_batch()
         for name in batch.schema.names:
-            bp.setdefault(name, []).extend(v for v in batch.column(name).to_pylist() if v)
+            if ":" in name:  # components, not the chunk's time columns
+                bp.setdefault(name, []).extend(v for v in batch.column(name).to_pylist() if v)
     origins = {v[0] for v in bp["ViewBlueprint:space_origin"]}
     assert {"/rollouts/000/world", "/rollouts/000/plots/theta", "/summary"} <= origins
     # opens on the rollouts' timeline (on the default log_time every plot would be empty)
