@@ -15,6 +15,7 @@ pushes). Neither solver object is picklable: build a ``Transcription`` inside ea
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 import time
 from dataclasses import dataclass
@@ -239,13 +240,62 @@ def compile_library(system: System, directory: str | None = None, flags=("-O1",)
         out = os.path.join(tmp, "nlp.so")
         if on_compile is not None:
             on_compile()
-        try:
-            subprocess.run(["gcc", "-fPIC", "-shared", *flags, src, "-o", out, "-lm"],
-                           check=True, capture_output=True, timeout=600)
-        except (OSError, subprocess.SubprocessError):
-            return None
+        if not _compile_in_parts(code.decode(), tmp, flags, out):
+            try:
+                subprocess.run(["gcc", "-fPIC", "-shared", *flags, src, "-o", out, "-lm"],
+                               check=True, capture_output=True, timeout=1200)
+            except (OSError, subprocess.SubprocessError):
+                return None
         os.replace(out, lib)
     return lib
+
+
+_UNIT = re.compile(r"^/\* \w+:\(.*\*/$", re.MULTILINE)
+
+
+def split_units(code: str, parts: int) -> list[str]:
+    """CasADi's generated C as up to ``parts`` self-contained translation units of about equal
+    size: the shared preamble (macros, sparsity patterns, helpers) and closing lines in each,
+    the functions (one ``/* name:(...) */`` unit each: a static body and its exported wrappers,
+    which call no other unit) dealt out largest first. One unit when the layout is not that."""
+    starts = [m.start() for m in _UNIT.finditer(code)]
+    end = code.rfind("#ifdef __cplusplus")
+    if len(starts) < 2 or parts < 2 or end < starts[-1]:
+        return [code]
+    units = [code[a:b] for a, b in zip(starts, starts[1:] + [end], strict=True)]
+    bins: list[list[str]] = [[] for _ in range(min(parts, len(units)))]
+    for unit in sorted(units, key=len, reverse=True):
+        min(bins, key=lambda b: sum(map(len, b))).append(unit)
+    return [code[:starts[0]] + "".join(b) + code[end:] for b in bins]
+
+
+def _compile_in_parts(code: str, tmp: str, flags, out: str) -> bool:
+    """Compile the units of ``split_units`` with one gcc per core, then link them into ``out``;
+    False when that is not possible (the caller compiles the file whole)."""
+    import subprocess
+
+    units = split_units(code, os.cpu_count() or 1)
+    if len(units) < 2:
+        return False
+    objects, procs = [], []
+    try:
+        for k, unit in enumerate(units):
+            c, o = os.path.join(tmp, f"part{k}.c"), os.path.join(tmp, f"part{k}.o")
+            with open(c, "w", encoding="utf-8") as fh:
+                fh.write(unit)
+            procs.append(subprocess.Popen(["gcc", "-fPIC", "-c", *flags, c, "-o", o],
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            objects.append(o)
+        if any(p.wait(timeout=1200) != 0 for p in procs):
+            return False
+        # every unit holds the preamble's few exported helpers, the same code each time
+        subprocess.run(["gcc", "-shared", "-Wl,--allow-multiple-definition", *objects, "-o",
+                        out, "-lm"], check=True, capture_output=True, timeout=600)
+    except (OSError, subprocess.SubprocessError):
+        for p in procs:
+            p.kill()
+        return False
+    return True
 
 
 def _jit_options() -> dict:

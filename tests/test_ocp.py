@@ -86,6 +86,31 @@ def test_codegen_library_matches_interpreted(pendulum):
     np.testing.assert_allclose(ra.z, rb.z, atol=1e-7)
 
 
+def test_codegen_in_parts_equals_whole(pendulum, tmp_path, monkeypatch):
+    """The NLP compiled as one gcc per core (translation units linked together) solves bit for
+    bit as the file compiled whole."""
+    import os
+
+    from optimal_control import ocp as ocp_mod
+
+    used = []
+    real = ocp_mod._compile_in_parts
+    monkeypatch.setattr(ocp_mod, "_compile_in_parts",
+                        lambda *a: used.append(real(*a)) or used[-1])
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    whole = compile_library(pendulum, str(tmp_path / "whole"))
+    monkeypatch.setattr(os, "cpu_count", lambda: 3)
+    parts = compile_library(pendulum, str(tmp_path / "parts"))
+    if whole is None:
+        pytest.skip("no C compiler")
+    assert used == [False, True]
+    x0 = np.array([1.0, -0.5])
+    ra, rb = (Transcription(pendulum, library=lib).solve_cold(x0, 1, "default")
+              for lib in (whole, parts))
+    assert ra.iterations == rb.iterations
+    np.testing.assert_array_equal(ra.z, rb.z)
+
+
 def test_neighbour_graph_excludes_self_and_is_sorted(pendulum):
     P = pendulum.parameters("validation", 50, seed=1)
     nb = neighbour_graph(pendulum, P, 8)
