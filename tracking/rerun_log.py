@@ -281,14 +281,6 @@ def tracked_body(model) -> int:
     return int(np.argmax(model.body_mass[1:]) + 1) if model.nbody > 1 else 0
 
 
-def _body_names(model) -> list[str]:
-    import mujoco
-    import rerun as rr
-
-    return [rr.escape_entity_path_part(_name(model, mujoco.mjtObj.mjOBJ_BODY, b, "body"))
-            for b in range(model.nbody)]
-
-
 def _rollout_poses(system, model, res: RolloutResults, i: int):
     """(xpos, xquat, xipos) along rollout i's simulated states and the bodies' centres of mass
     along its reference (None without one); None when nothing was simulated."""
@@ -315,7 +307,8 @@ def _log_all(rec, system, model, res: RolloutResults, labels, poses, tracked):
             static=True)
 
     bodies = list(range(1, model.nbody))
-    body_names = _body_names(model)
+    body_names = [rr.escape_entity_path_part(_name(model, mujoco.mjtObj.mjOBJ_BODY, b, "body"))
+                  for b in range(model.nbody)]
     geoms_of = {b: [] for b in range(model.nbody)}
     for g in range(model.ngeom):
         geoms_of[int(model.geom_bodyid[g])].append(g)
