@@ -29,6 +29,20 @@ positive_float = _number(float, lambda v: v > 0, "a positive number")
 nonnegative_float = _number(float, lambda v: v >= 0, "a number >= 0")
 
 
+def class_list(text: str) -> tuple[int, ...]:
+    """Comma-separated expert classes (numbers >= 0), or "none" for no class."""
+    if text.strip().lower() == "none":
+        return ()
+    try:
+        classes = tuple(int(c) for c in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated class numbers or none, got {text!r}") from None
+    if any(c < 0 for c in classes):
+        raise argparse.ArgumentTypeError(f"class numbers are >= 0, got {text!r}")
+    return classes
+
+
 def writable_dir(path: Path | str, flag: str) -> Path:
     """Create ``path`` (a directory) before any work, or a TrajmoeError naming ``flag``."""
     path = Path(path)

@@ -47,6 +47,10 @@ def register(sub) -> None:
                    help="how the samples outside the cold subset get their first solution: from "
                    "the nearest cold-solved samples (nearest), or in waves outward from them, "
                    "each from its nearest samples solved before (waves; default: the system's)")
+    g.add_argument("--recheck", type=args_.class_list, default=None, metavar="C1,C2|none",
+                   help="expert classes whose samples get those classes' cold starts again once "
+                   "the sweeps stop, the sweeps then going on (default: the system's; none: no "
+                   "recheck)")
     g.add_argument("--no-codegen", action="store_true",
                    help="do not compile the NLP functions with gcc (slower)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -74,7 +78,7 @@ def cmd_generate(args) -> int:
         workers=args.workers, backend=args.backend, address=args.address,
         neighbours=args.neighbours, max_sweeps=args.max_sweeps,
         cold_fraction=args.cold_fraction, per_class=args.per_class, fill=args.fill,
-        jit=not args.no_codegen,
+        recheck=args.recheck, jit=not args.no_codegen,
         progress=not args.quiet,
     )
     print(format_info(ds.info()))
@@ -136,6 +140,12 @@ def format_info(i: dict) -> str:
                      f"samples; "
                      f"{i['best_from_fill']} filled warm from their nearest")
     lines.append(f"  sweeps     {sw}; best found by a sweep: {i['best_from_sweep']}")
+    if i.get("recheck"):
+        r = i["recheck"]
+        lines.append(f"  recheck    classes {', '.join(map(str, r['classes']))}: "
+                     f"{r['solves_this_session']} cold solves (by the session that ran it), "
+                     f"{r['improved']} samples improved; best found by it: "
+                     f"{r['best_from_recheck']}")
     if i.get("warm_solves") is not None:
         limit = (f", at most {i['per_class']} neighbours per expert class" if i.get("per_class")
                  else "")

@@ -334,6 +334,10 @@ def summarize(ds: Dataset) -> dict:
     from_sweep = int(sum(int((src == p).sum()) for p, kind in enumerate(phases)
                          if kind == "sweep"))
     from_fill = int(sum(int((src == p).sum()) for p, kind in enumerate(phases) if kind == "fill"))
+    recheck = m.get("recheck")
+    if recheck is not None:
+        recheck = {**recheck, "classes": m["generator"].get("recheck", []),
+                   "best_from_recheck": int((src == recheck["phase"]).sum())}
     return {
         "directory": ds.directory,
         "system": m["system"],
@@ -363,6 +367,7 @@ def summarize(ds: Dataset) -> dict:
         "samples_cold_tried": int(tried.sum()),
         "mean_converged_starts": float(n_start_ok.mean()) if len(n_start_ok) else 0.0,
         "sweeps": m.get("sweeps", []),
+        "recheck": recheck,
         "wall_time_s": m.get("wall_time_s"),
         "settings_hash": m["settings_hash"],
         "manifest_hash": ds.manifest_hash,

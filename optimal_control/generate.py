@@ -73,8 +73,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
              workers: int | None = 1, backend: str = "local", address: str | None = None,
              neighbours: int = 8, max_sweeps: int | None = None, shard_size: int | None = None,
              cold_fraction: float | None = None, fill_neighbours: int = 8,
-             per_class: int | None = None, fill: str | None = None, jit: bool = True,
-             progress: bool = True):
+             per_class: int | None = None, fill: str | None = None,
+             recheck: tuple[int, ...] | None = None, jit: bool = True, progress: bool = True):
     """Generate (or resume, or find complete) the dataset of system ``spec`` into ``out``.
 
     ``cold_fraction``: share of the samples solved from every cold start (default: all when
@@ -86,7 +86,9 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     ``system.sampling.per_class`` or 2 when only a subset is solved cold, else 0). ``fill``:
     ``"nearest"`` (from the cold-solved samples) or ``"waves"`` (outward from them, each wave
     from the samples solved before it; default ``system.sampling.fill``). ``max_sweeps``:
-    default ``system.sampling.max_sweeps``.
+    the cap of each run of sweeps, default ``system.sampling.max_sweeps``. ``recheck``: expert
+    classes whose samples get those classes' cold starts once the sweeps stop, the sweeps then
+    going on (default ``system.sampling.recheck``; ``()``: none).
 
     Returns the loaded Dataset. Raises TrajmoeError for user errors (unknown system, bad
     arguments, a directory that holds something else).
@@ -109,6 +111,10 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     if fill is not None and fill not in FILL_MODES:
         raise TrajmoeError(f"--fill must be one of {', '.join(FILL_MODES)}, got {fill!r}")
     system = get_system(spec)
+    recheck = tuple(system.sampling.recheck if recheck is None else recheck)
+    if not all(0 <= c < system.n_experts for c in recheck):
+        raise TrajmoeError(f"--recheck: {system.name!r} has expert classes 0.."
+                           f"{system.n_experts - 1}, got {', '.join(map(str, recheck))}")
     backend_obj = make_backend(backend, workers, address)  # validates before anything is written
     if max_sweeps is None:
         max_sweeps = system.sampling.max_sweeps
@@ -139,6 +145,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     fill = fill or system.sampling.fill
     if partial and fill != "nearest":  # absent for the original fill, likewise
         config["generator"]["fill"] = fill
+    if recheck:  # likewise
+        config["generator"]["recheck"] = sorted(set(recheck))
     out = os.fspath(out)
     if not out:
         raise TrajmoeError("--out must not be empty")
@@ -203,19 +211,27 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         library = compile_library(system, on_compile=announce)
     shards = [np.arange(s * shard_size, min(n, (s + 1) * shard_size)) for s in range(n_shards)]
     subset = solve.cold_subset(n, cold_fraction, seed)
+    nbrs = solve.neighbour_graph(system, P, neighbours)
     if not partial:
         wave = np.zeros(n, dtype=np.int64)
     elif fill == "waves":
-        wave = solve.fill_waves(subset, solve.neighbour_graph(system, P, fill_neighbours))
+        graph = nbrs if fill_neighbours == neighbours else solve.neighbour_graph(
+            system, P, fill_neighbours)
+        wave = solve.fill_waves(subset, graph)
     else:
         wave = np.where(subset, 0, 1)
-    plan = _Plan(wave, fill_neighbours, per_class)
+    plan = _Plan(wave, fill_neighbours, per_class, config["generator"].get("recheck", ()))
 
     with backend_obj as be:
-        state = None
+        # the state after the last phase, kept in memory from phase to phase (read from disk
+        # only when resuming), and its expert labels (for the per-class candidate limit)
+        state = labels = None
         phase = 0
         sweeps = []
         fills = []
+        recheck_summary = None
+        kinds = []
+        series = 0  # sweeps since the fill or the recheck
         nan_warnings = 0
         while True:
             summary_path = os.path.join(work, f"phase-{phase:02d}.json")
@@ -223,31 +239,44 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
             if os.path.exists(summary_path):
                 with open(summary_path, encoding="utf-8") as fh:
                     summary = json.load(fh)
-                state = None  # loaded lazily when the next phase needs it
+                state = labels = None  # loaded lazily when the next phase needs it
             else:
                 if phase > 0 and state is None:
                     state = _load_phase(os.path.join(work, f"phase-{phase - 1:02d}"), shards)
-                summary = _run_phase(be, phase, spec, library, P, shards, state, system,
-                                     neighbours, pdir, clock, progress, plan)
+                if phase > 0 and plan.needs_labels and labels is None:
+                    labels = _labels(system, state)
+                summary, after = _run_phase(be, phase, spec, library, P, shards, state, labels,
+                                            nbrs, system, pdir, clock, progress, plan)
                 atomic_write_json(summary_path, summary)
-                state = None
+                if plan.needs_labels:
+                    labels = _labels(system, after, state, labels)
+                state = after
             kind = plan.kind(phase)
+            kinds.append(kind)
             nan_warnings += int(summary.get("nan_warnings_this_session", 0))
             if kind == "sweep":
                 sweeps.append(summary)
+                series += 1
             elif kind == "fill":
                 fills.append(summary)
-            if kind == "sweep" and (plan.sweep(phase) >= max_sweeps or summary["improved"] == 0):
+            elif kind == "recheck":
+                recheck_summary = summary
+                series = 0
+            if kind == "sweep" and (series >= max_sweeps or summary["improved"] == 0):
+                if not plan.recheck or plan.recheck_phase is not None:
+                    break
+                plan.recheck_phase = phase + 1
+            if kind == "recheck" and summary["improved"] == 0:
                 break
             if max_sweeps == 0 and phase == plan.n_fill:
                 break
             phase += 1
-        final_dir = os.path.join(work, f"phase-{phase:02d}")
-        state = _load_phase(final_dir, shards)
+        if state is None:
+            state = _load_phase(os.path.join(work, f"phase-{phase:02d}"), shards)
         cold = _load_phase(os.path.join(work, "phase-00"), shards, ("converged",))
         manifest = _finalize(out, system, config, P, shards, state, sweeps, clock, backend,
                              be.workers, library, int(cold["converged"].sum()),
-                             int(subset.sum()), fills, nan_warnings)
+                             int(subset.sum()), fills, nan_warnings, kinds, recheck_summary)
     shutil.rmtree(work, ignore_errors=True)
     del manifest
     return ds_mod.load_dataset(out, system=system)
@@ -268,20 +297,31 @@ def _lock(work: str, out: str):
 
 
 class _Plan:
-    """The phases of a run: cold starts (``wave`` 0), the fill waves 1 .. n_fill, then sweeps."""
+    """The phases of a run: cold starts (``wave`` 0), the fill waves 1 .. n_fill, sweeps, and,
+    with ``recheck`` classes, once the sweeps stop: a recheck, then sweeps again."""
 
-    def __init__(self, wave, fill_k, per_class):
+    def __init__(self, wave, fill_k, per_class, recheck=()):
         self.wave, self.fill_k, self.per_class = wave, fill_k, per_class
+        self.recheck = tuple(recheck)
         self.subset = wave == 0
         self.n_fill = int(wave.max())
+        self.recheck_phase = None  # known when the first sweeps stop
+
+    @property
+    def needs_labels(self) -> bool:
+        return bool(self.per_class or self.recheck)
 
     def kind(self, phase: int) -> str:
         if phase == 0:
             return "cold"
-        return "fill" if phase <= self.n_fill else "sweep"
+        if phase <= self.n_fill:
+            return "fill"
+        return "recheck" if phase == self.recheck_phase else "sweep"
 
     def sweep(self, phase: int) -> int:
-        return phase - self.n_fill
+        """The sweep's number, counted over the whole run."""
+        after = self.recheck_phase is not None and phase > self.recheck_phase
+        return phase - self.n_fill - int(after)
 
     def solved_by(self, phase: int) -> np.ndarray:
         """The samples solved once ``phase`` is done."""
@@ -346,8 +386,10 @@ def _shard_path(pdir: str, s: int) -> str:
     return os.path.join(pdir, f"shard-{s:05d}.parquet")
 
 
-def _load_phase(pdir: str, shards, keys=STATE_KEYS) -> dict:
-    parts = [ds_mod.parquet_to_arrays(_shard_path(pdir, s), list(keys)) for s in range(len(shards))]
+def _load_phase(pdir: str, shards, keys=STATE_KEYS, first: int = 0) -> dict:
+    """The state of ``shards`` (shard numbers from ``first``) as a phase left it on disk."""
+    parts = [ds_mod.parquet_to_arrays(_shard_path(pdir, first + s), list(keys))
+             for s in range(len(shards))]
     return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 
@@ -361,84 +403,138 @@ def _shard_ok(path: str, rows: np.ndarray) -> bool:
     return np.array_equal(idx, rows)
 
 
-def _run_phase(be, phase, spec, library, P, shards, prev, system, k, pdir, clock, progress,
-               plan):
+def _run_phase(be, phase, spec, library, P, shards, prev, labels, nbrs, system, pdir, clock,
+               progress, plan):
+    """Run one phase over every shard not yet written; returns (summary, the state after it).
+
+    Only shards with work go to the workers, those with the most first (a shorter tail). The
+    others carry their state over: a hard link to the previous phase's file when it is
+    unchanged, else written here."""
     os.makedirs(pdir, exist_ok=True)
+    prev_dir = os.path.join(os.path.dirname(pdir), f"phase-{phase - 1:02d}")
     todo = [s for s, rows in enumerate(shards) if not _shard_ok(_shard_path(pdir, s), rows)]
     kind = plan.kind(phase)
     solved = plan.solved_by(phase)
     # the bar counts the samples this phase solves: in a cold phase only the subset, in a fill
-    # wave that wave
+    # wave that wave, in a recheck its classes' samples
     counted = solved & (plan.wave >= phase) if kind != "sweep" else np.ones(len(P), dtype=bool)
-    done_rows = sum(int(counted[shards[s]].sum()) for s in set(range(len(shards))) - set(todo))
-    # expert labels of the previous phase's solutions, for the per-class candidate limit
-    labels = solve.state_labels(system, prev) if plan.per_class and kind != "cold" else None
+    parts: dict[int, dict] = {}
     if kind == "cold":
-        def tasks():
-            for s in todo:
-                rows = shards[s]
-                yield {"phase": 0, "kind": "cold", "spec": spec, "library": library,
-                       "indices": rows, "P": P[rows], "solve_mask": plan.subset[rows]}
+        # every shard goes to a worker (one without cold samples gets its empty state there)
+        work = {s: 1 + int(plan.subset[shards[s]].sum()) for s in todo}
+
+        def task(s, rows):
+            return {"phase": 0, "kind": "cold", "spec": spec, "library": library,
+                    "indices": rows, "P": P[rows], "solve_mask": plan.subset[rows]}
         desc = "cold starts" if plan.n_fill == 0 else f"cold starts (a subset of {len(P)})"
-    elif kind == "fill":
-        source, targets = plan.wave < phase, plan.wave == phase
-
-        def tasks():
-            for s in todo:
-                rows = shards[s]
-                yield {"phase": phase, "kind": "fill", "spec": spec, "library": library,
-                       "indices": rows, "P": P[rows],
-                       "state": {key: prev[key][rows] for key in STATE_KEYS},
-                       "fill_mask": targets[rows],
-                       "candidates": solve.fill_candidates(system, P, source, targets, prev,
-                                                           rows, plan.fill_k, labels,
-                                                           plan.per_class)}
-        desc = ("fill from cold neighbours" if plan.n_fill == 1
-                else f"fill wave {phase}/{plan.n_fill}")
     else:
-        nbrs = solve.neighbour_graph(system, P, k)
-        # the first sweep skips the starts the fill already solved from (unchanged since)
-        seen = plan.fill_starts(system, P, prev, labels) if plan.sweep(phase) == 1 else None
+        if kind == "recheck":
+            targets = np.isin(labels, plan.recheck) & prev["converged"]
+            counted = targets
+            pos = nb = []
+            has_work = targets
+            desc = f"recheck of classes {', '.join(map(str, plan.recheck))}"
+        elif kind == "fill":
+            source, targets = plan.wave < phase, plan.wave == phase
+            pos, nb = solve.fill_pairs(system, P, source, targets, prev["converged"],
+                                       np.arange(len(P)), plan.fill_k, labels, plan.per_class)
+            # a target without a converged neighbour still needs the worker (its cold starts)
+            has_work = targets
+            desc = ("fill from cold neighbours" if plan.n_fill == 1
+                    else f"fill wave {phase}/{plan.n_fill}")
+        else:
+            # the first sweep skips the starts the fill already solved from (unchanged since)
+            seen = plan.fill_starts(system, P, prev, labels) if plan.sweep(phase) == 1 else None
+            pos, nb = solve.sweep_pairs(prev, nbrs, np.arange(len(P)), labels, plan.per_class,
+                                        seen)
+            has_work = np.zeros(len(P), dtype=bool)
+            desc = f"sweep {plan.sweep(phase)}"
+        pos, nb = np.asarray(pos, dtype=np.int64), np.asarray(nb, dtype=np.int64)
+        shard_of = pos // len(shards[0])
+        work = {s: int((shard_of == s).sum()) + int(has_work[shards[s]].any()) for s in todo}
 
-        def tasks():
-            for s in todo:
-                rows = shards[s]
-                yield {"phase": phase, "spec": spec, "library": library, "indices": rows,
-                       "P": P[rows], "state": {key: prev[key][rows] for key in STATE_KEYS},
-                       "candidates": solve.sweep_candidates(prev, nbrs, rows, labels,
-                                                            plan.per_class, seen)}
-        desc = f"sweep {plan.sweep(phase)}"
+        def task(s, rows):
+            mine = shard_of == s
+            t = {"phase": phase, "kind": kind, "spec": spec, "library": library,
+                 "indices": rows, "P": P[rows],
+                 "state": {key: prev[key][rows] for key in STATE_KEYS},
+                 "candidates": solve.gather_candidates(prev, pos[mine] - rows[0], nb[mine])}
+            if kind == "fill":
+                t["fill_mask"] = targets[rows]
+            elif kind == "recheck":
+                t["recheck_mask"], t["classes"] = targets[rows], plan.recheck
+            return t
+
+        for s in [s for s in todo if not work[s]]:  # nothing to solve: the state carries over
+            rows = shards[s]
+            part = {key: prev[key][rows] for key in STATE_KEYS}
+            # what a worker would set: a fill marks every converged sample changed, the others
+            # only what improved
+            part["changed"] = part["converged"].copy() if kind == "fill" else \
+                np.zeros(len(rows), dtype=bool)
+            path = _shard_path(pdir, s)
+            if np.array_equal(part["changed"], prev["changed"][rows]):
+                _link(_shard_path(prev_dir, s), path)
+            else:
+                write_arrays(path, {"index": rows, **part})
+            parts[s] = part
+    done_rows = sum(int(counted[shards[s]].sum()) for s in set(range(len(shards))) - set(todo))
+    busy = sorted((s for s in todo if work[s]), key=lambda s: -work[s])
     bar = _Progress(progress, int(counted.sum()), desc, initial=done_rows)
-    failed = improved = solves = nan_warnings = 0
+    bar.update(sum(int(counted[shards[s]].sum()) for s in parts))
+    failed = solves = nan_warnings = 0
     t0 = time.time()
-    for res in be.imap_unordered(solve.run_task, tasks()):
+    for res in be.imap_unordered(solve.run_task, (task(s, shards[s]) for s in busy)):
         nan_warnings += int(res.get("nan_warnings", 0))
         s = int(res["index"][0]) // len(shards[0])
-        cols = {"index": res["index"], **{key: res[key] for key in STATE_KEYS}}
-        write_arrays(_shard_path(pdir, s), cols)
+        parts[s] = {key: res[key] for key in STATE_KEYS}
+        write_arrays(_shard_path(pdir, s), {"index": res["index"], **parts[s]})
         clock.save()
         failed += int((~res["converged"] & solved[res["index"]]).sum())
-        if kind == "sweep":
-            improved += int(res["changed"].sum())
+        solves += int((res["start_status"] != solve.NOT_TRIED).sum())  # cold solves
         if phase > 0:
             solves += int(res["n_warm"].sum() - prev["n_warm"][res["index"]].sum())
-        else:
-            solves += int((res["start_status"] != solve.NOT_TRIED).sum())
-        bar.update(int(counted[res["index"]].sum()), failed=failed,
-                   **({"improved": improved} if kind == "sweep" else {}))
+            solves -= int((prev["start_status"][res["index"]] != solve.NOT_TRIED).sum())
+        bar.update(int(counted[res["index"]].sum()), failed=failed)
     bar.close()
+    for s in set(range(len(shards))) - set(parts):  # written by an earlier session
+        parts[s] = _load_phase(pdir, [shards[s]], first=s)
+    state = {key: np.concatenate([parts[s][key] for s in range(len(shards))])
+             for key in STATE_KEYS}
     # counts over the whole phase (also the shards done in an earlier session)
-    st = _load_phase(pdir, shards, ("converged", "changed", "n_warm"))
-    unsolved = ~st["converged"] & solved
-    summary = {"phase": phase, "kind": kind, "failed": int(unsolved.sum()),
-               "improved": int(st["changed"].sum()) if kind == "sweep" else None,
+    summary = {"phase": phase, "kind": kind,
+               "failed": int((~state["converged"] & solved).sum()),
+               "improved": int(state["changed"].sum()) if kind in ("sweep", "recheck") else None,
                "solves_this_session": solves, "session_s": time.time() - t0,
                "nan_warnings_this_session": nan_warnings}
     if phase > 0:
-        summary["warm_solves_total"] = int(st["n_warm"].sum())
+        summary["warm_solves_total"] = int(state["n_warm"].sum())
     if kind == "sweep":
         summary["sweep"] = plan.sweep(phase)
-    return summary
+    return summary, state
+
+
+def _link(src: str, dst: str):
+    """``dst`` as a hard link to ``src`` (a copy where links are not possible), atomically."""
+    tmp = os.path.join(os.path.dirname(dst), f".tmp-{os.path.basename(dst)}")
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def _labels(system, state, before=None, labels=None) -> np.ndarray:
+    """Expert labels of ``state``'s solutions; given the state ``before`` and its ``labels``,
+    only the rows whose solution changed are labelled again."""
+    if before is None or labels is None:
+        return solve.state_labels(system, state)
+    moved = ((state["z"] != before["z"]).any(axis=1)
+             | (state["converged"] != before["converged"]))
+    out = labels.copy()
+    if moved.any():
+        out[moved] = solve.state_labels(system, {k: state[k][moved] for k in ("z", "converged")})
+    return out
 
 
 def _plain(opts: dict) -> dict:
@@ -446,7 +542,7 @@ def _plain(opts: dict) -> dict:
 
 
 def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, workers, library,
-              cold_converged, cold_samples, fills, nan_warnings):
+              cold_converged, cold_samples, fills, nan_warnings, kinds, recheck):
     conv = state["converged"].astype(bool)
     Z = state["z"]
     labels = np.full(len(P), -1, dtype=np.int64)
@@ -498,10 +594,10 @@ def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, wor
             # completed each phase)
             "nan_warnings": nan_warnings,
         },
-        "phases": ["cold"] + ["fill"] * len(fills)
-        + ["sweep"] * len(sweeps),
+        "phases": kinds,
         "fill": _fill_summary(fills),
         "sweeps": sweeps,
+        **({"recheck": recheck} if recheck is not None else {}),
         "shards": entries,
         "solver_options": {"cold": _plain({**COLD_OPTIONS, **system.ocp.ipopt_options}),
                            "warm": _plain({**WARM_OPTIONS, **system.ocp.ipopt_options})},

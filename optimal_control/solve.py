@@ -100,7 +100,7 @@ def run_task(task: dict) -> dict:
     task's solves (counted, not printed: a hard OCP writes hundreds)."""
     tr = worker_transcription(task["spec"], task.get("library"))
     kind = task.get("kind", "cold" if task["phase"] == 0 else "sweep")
-    run = {"cold": _run_cold, "fill": _run_fill}.get(kind, _run_sweep)
+    run = {"cold": _run_cold, "fill": _run_fill, "recheck": _run_recheck}.get(kind, _run_sweep)
     with counted_nan_warnings() as count:
         result = run(tr, task)
     result["nan_warnings"] = count[0]
@@ -145,12 +145,18 @@ def _run_cold(tr, task: dict) -> dict:
         if solve_mask is not None and not solve_mask[i]:
             continue
         _cold_starts(tr, st, i, x0)
+        st["changed"][i] = st["converged"][i]
     st["index"] = np.asarray(task["indices"], dtype=np.int64)
     return st
 
 
-def _cold_starts(tr, st: dict, i: int, x0) -> None:
+def _cold_starts(tr, st: dict, i: int, x0, which=None) -> bool:
+    """Cold solves of sample ``i`` from the system's starts (those in ``which``, default all);
+    True when one of them made it cheaper."""
+    better = False
     for s, (g, guess) in enumerate(tr.system.ocp.starts):
+        if which is not None and s not in which:
+            continue
         r = tr.solve_cold(x0, g, guess)
         st["start_status"][i, s] = r.status
         st["start_iterations"][i, s] = r.iterations
@@ -159,7 +165,32 @@ def _cold_starts(tr, st: dict, i: int, x0) -> None:
         if r.converged and improves(r.cost, st["cost"][i]):
             _take(st, i, r, g)
             st["start"][i] = s
-    st["changed"][i] = st["converged"][i]
+            better = True
+    return better
+
+
+def start_classes(tr, x0) -> np.ndarray:
+    """The expert class of each cold start's initial guess at ``x0``."""
+    Z = np.stack([tr.guess(x0, g, guess) for g, guess in tr.system.ocp.starts])
+    return np.asarray(tr.system.classes(Z), dtype=np.int64)
+
+
+def _run_recheck(tr, task: dict) -> dict:
+    """Samples of the rugged classes (``recheck_mask``): the cold starts not tried yet whose
+    initial guess is in one of ``classes``. Changed: the samples they made cheaper."""
+    P = np.asarray(task["P"], float)
+    st = {k: np.array(v, copy=True) for k, v in task["state"].items()}
+    st["changed"][:] = False
+    classes = np.asarray(task["classes"])
+    for i in np.flatnonzero(task["recheck_mask"]):
+        which = set(np.flatnonzero(np.isin(start_classes(tr, P[i]), classes)
+                                   & (st["start_status"][i] == NOT_TRIED)).tolist())
+        if which and _cold_starts(tr, st, int(i), P[i], which):
+            st["source_sweep"][i] = int(task["phase"])
+            st["source_neighbour"][i] = -1
+            st["changed"][i] = True
+    st["index"] = np.asarray(task["indices"], dtype=np.int64)
+    return st
 
 
 def _run_fill(tr, task: dict) -> dict:
@@ -266,19 +297,12 @@ def fill_waves(subset: np.ndarray, nbrs: np.ndarray) -> np.ndarray:
     return wave
 
 
-def fill_candidates(system: System, P: np.ndarray, source: np.ndarray, targets: np.ndarray,
-                    state: dict, rows: np.ndarray, k: int, labels=None,
-                    per_class: int = 0) -> dict:
-    """For the samples ``rows`` in ``targets``: their k nearest samples in ``source`` that
-    converged (at most ``per_class`` of each label when per_class > 0)."""
-    return _gather(state, *fill_pairs(system, P, source, targets, state["converged"], rows, k,
-                                      labels, per_class))
-
-
 def fill_pairs(system: System, P: np.ndarray, source: np.ndarray, targets: np.ndarray,
                converged: np.ndarray, rows: np.ndarray, k: int, labels=None,
                per_class: int = 0) -> tuple[list[int], list[int]]:
-    """``fill_candidates`` as (positions in ``rows``, neighbour indices)."""
+    """The fill's candidates for the samples ``rows`` in ``targets``, as (positions in ``rows``,
+    neighbour indices): their k nearest samples in ``source`` that converged (at most
+    ``per_class`` of each label when per_class > 0), nearest first."""
     from scipy.spatial import cKDTree
 
     lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
@@ -314,7 +338,9 @@ def _limit_per_class(neighbours, labels, per_class: int):
     return out
 
 
-def _gather(state: dict, pos, nb) -> dict:
+def gather_candidates(state: dict, pos, nb) -> dict:
+    """The candidate rows (positions, neighbours) with the neighbours' goals, solutions and
+    multipliers: what a fill or sweep task solves from."""
     nb_arr = np.asarray(nb, dtype=np.int64)
     return {
         "pos": np.asarray(pos, dtype=np.int64),
@@ -326,21 +352,23 @@ def _gather(state: dict, pos, nb) -> dict:
     }
 
 
-def sweep_candidates(state: dict, nbrs: np.ndarray, rows: np.ndarray, labels=None,
-                     per_class: int = 0, seen=None) -> dict:
-    """Candidates of a sweep for samples ``rows``: neighbours (nearest first) that converged and
-    changed, at most ``per_class`` of each label when per_class > 0. ``seen``: {sample: the
-    neighbours whose current solutions it was already solved from}; those are dropped (after
-    the per-class choice, which they still count in): the same start gives the same result."""
+def sweep_pairs(state: dict, nbrs: np.ndarray, rows: np.ndarray, labels=None,
+                per_class: int = 0, seen=None) -> tuple[list[int], list[int]]:
+    """A sweep's candidates for the samples ``rows``, as (positions in ``rows``, neighbour
+    indices): neighbours (nearest first) that converged and changed, at most ``per_class`` of
+    each label when per_class > 0. ``seen``: {sample: the neighbours whose current solutions
+    it was already solved from}; those are dropped (after the per-class choice, which they
+    still count in): the same start gives the same result."""
     pos, nb = [], []
+    live_mask = np.asarray(state["changed"], bool) & np.asarray(state["converged"], bool)
     for p, i in enumerate(rows):
-        live = [int(j) for j in nbrs[i] if state["changed"][j] and state["converged"][j]]
+        live = [int(j) for j in nbrs[i] if live_mask[j]]
         done = seen.get(int(i), ()) if seen else ()
         for j in _limit_per_class(live, labels, per_class):
             if j not in done:
                 pos.append(p)
                 nb.append(j)
-    return _gather(state, pos, nb)
+    return pos, nb
 
 
 def state_labels(system: System, state: dict) -> np.ndarray:

@@ -138,6 +138,10 @@ class Sampling:
     in which one of its nearest neighbours is solved), so every warm start comes from near.
     ``max_sweeps``: the generator's cap on neighbour sweeps (they stop earlier when one
     improves nothing).
+    ``recheck``: expert classes whose optima are rugged (a neighbour's solution misses some of
+    their local minima). Once the sweeps stop, every sample of these classes gets the cold
+    starts whose initial guess is in one of them (those it has not had), then the sweeps go on
+    from what that improved.
     """
 
     lower: tuple[float, ...]
@@ -149,6 +153,7 @@ class Sampling:
     per_class: int | None = None
     fill: str = "nearest"
     max_sweeps: int = 6
+    recheck: tuple[int, ...] = ()
 
     def grid(self) -> Array:
         axes = [
@@ -844,6 +849,10 @@ def _check_system(s: System) -> None:
         fail("sampling.max_sweeps", f"must be an int >= 0, got {sm.max_sweeps!r}")
     if sm.fill not in FILL_MODES:
         fail("sampling.fill", f"must be one of {', '.join(FILL_MODES)}, got {sm.fill!r}")
+    if not isinstance(sm.recheck, tuple) or not all(
+            isinstance(c, int) and 0 <= c < s.n_experts for c in sm.recheck):
+        fail("sampling.recheck", f"must hold expert classes 0..{s.n_experts - 1}, got "
+             f"{sm.recheck!r}")
     if sm.grid_steps is not None and (
         len(sm.grid_steps) != nx or any(st <= 0 for st in sm.grid_steps)
     ):

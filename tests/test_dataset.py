@@ -268,3 +268,29 @@ def test_two_generators_on_one_directory_is_an_error(tmp_path):
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         with pytest.raises(DatasetError, match="another `trajmoe generate` is writing"):
             generate("pendulum", tmp_path / "ds", n=5, progress=False)
+
+
+def test_recheck_cold_starts_the_named_classes_and_sweeps_on(tmp_path):
+    # the pendulum's starts are guesses of its classes 0, 1, 2, in that order
+    kw = dict(split="validation", n=120, seed=3, shard_size=20, cold_fraction=0.05,
+              fill="waves", per_class=1, workers=1, progress=False)
+    base = generate("pendulum", tmp_path / "base", **kw)
+    rc = generate("pendulum", tmp_path / "rc", recheck=(1, 2), **kw)
+    phases = rc.manifest["phases"]
+    k = phases.index("recheck")
+    assert phases[:k] == base.manifest["phases"]
+    assert phases[k + 1:] == ["sweep"] * (len(phases) - k - 1)
+    assert rc.manifest["generator"]["recheck"] == [1, 2]
+    assert "recheck" not in base.manifest["generator"]
+    # the state before the recheck is the run without it: its labels say who is rechecked
+    subset = (base.meta["start_status"] != "not_tried").all(axis=1)
+    rechecked = np.isin(base.meta["label"], (1, 2)) & ~subset
+    tried = rc.meta["start_status"] != "not_tried"
+    assert rechecked.any() and (~rechecked & ~subset).any()
+    np.testing.assert_array_equal(tried[~subset], np.stack(
+        [np.zeros_like(rechecked), rechecked, rechecked], axis=1)[~subset])
+    info = rc.info()["recheck"]
+    assert info["improved"] > 0 and len(phases) > k + 1  # the sweeps went on from there
+    assert np.all(rc.meta["cost"] <= base.meta["cost"])
+    assert (rc.meta["cost"] < base.meta["cost"]).sum() >= info["improved"]
+    assert info["best_from_recheck"] == (rc.meta["source_phase"] == k).sum() > 0

@@ -271,6 +271,9 @@ def make_system() -> System:
             per_class=1,
             fill="waves",
             max_sweeps=30,
+            # through the gap (RLL, RLR) the nearly free yaw leaves many local minima that
+            # neighbours' solutions miss: those samples get both gap guesses cold
+            recheck=(1, 5),
         ),
         mujoco=MujocoMap(_to_mujoco, _from_mujoco, _ctrl, _state_rate),
         validation=Validation(openloop_horizon=2.0),
