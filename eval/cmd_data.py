@@ -51,6 +51,9 @@ def register(sub) -> None:
                    help="expert classes whose samples get those classes' cold starts again once "
                    "the sweeps stop, the sweeps then going on (default: the system's; none: no "
                    "recheck)")
+    g.add_argument("--smooth", type=args_.class_list, default=None, metavar="C1,C2|none",
+                   help="expert classes whose samples the sweeps re-solve only from neighbours of "
+                   "other classes (one local minimum per class; default: the system's)")
     g.add_argument("--no-codegen", action="store_true",
                    help="do not compile the NLP functions with gcc (slower)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -78,7 +81,7 @@ def cmd_generate(args) -> int:
         workers=args.workers, backend=args.backend, address=args.address,
         neighbours=args.neighbours, max_sweeps=args.max_sweeps,
         cold_fraction=args.cold_fraction, per_class=args.per_class, fill=args.fill,
-        recheck=args.recheck, jit=not args.no_codegen,
+        recheck=args.recheck, smooth=args.smooth, jit=not args.no_codegen,
         progress=not args.quiet,
     )
     print(format_info(ds.info()))

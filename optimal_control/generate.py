@@ -74,7 +74,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
              neighbours: int = 8, max_sweeps: int | None = None, shard_size: int | None = None,
              cold_fraction: float | None = None, fill_neighbours: int = 8,
              per_class: int | None = None, fill: str | None = None,
-             recheck: tuple[int, ...] | None = None, jit: bool = True, progress: bool = True):
+             recheck: tuple[int, ...] | None = None, smooth: tuple[int, ...] | None = None,
+             jit: bool = True, progress: bool = True):
     """Generate (or resume, or find complete) the dataset of system ``spec`` into ``out``.
 
     ``cold_fraction``: share of the samples solved from every cold start (default: all when
@@ -88,7 +89,9 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     from the samples solved before it; default ``system.sampling.fill``). ``max_sweeps``:
     the cap of each run of sweeps, default ``system.sampling.max_sweeps``. ``recheck``: expert
     classes whose samples get those classes' cold starts once the sweeps stop, the sweeps then
-    going on (default ``system.sampling.recheck``; ``()``: none).
+    going on (default ``system.sampling.recheck``; ``()``: none). ``smooth``: expert classes
+    whose samples the sweeps re-solve only from neighbours of other classes (default
+    ``system.sampling.smooth``).
 
     Returns the loaded Dataset. Raises TrajmoeError for user errors (unknown system, bad
     arguments, a directory that holds something else).
@@ -112,9 +115,14 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         raise TrajmoeError(f"--fill must be one of {', '.join(FILL_MODES)}, got {fill!r}")
     system = get_system(spec)
     recheck = tuple(system.sampling.recheck if recheck is None else recheck)
-    if not all(0 <= c < system.n_experts for c in recheck):
-        raise TrajmoeError(f"--recheck: {system.name!r} has expert classes 0.."
-                           f"{system.n_experts - 1}, got {', '.join(map(str, recheck))}")
+    smooth = tuple(system.sampling.smooth if smooth is None else smooth)
+    for flag, classes in (("--recheck", recheck), ("--smooth", smooth)):
+        if not all(0 <= c < system.n_experts for c in classes):
+            raise TrajmoeError(f"{flag}: {system.name!r} has expert classes 0.."
+                               f"{system.n_experts - 1}, got {', '.join(map(str, classes))}")
+    if set(recheck) & set(smooth):
+        raise TrajmoeError(f"--recheck and --smooth share classes "
+                           f"{sorted(set(recheck) & set(smooth))}: a class is rugged or smooth")
     backend_obj = make_backend(backend, workers, address)  # validates before anything is written
     if max_sweeps is None:
         max_sweeps = system.sampling.max_sweeps
@@ -147,6 +155,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         config["generator"]["fill"] = fill
     if recheck:  # likewise
         config["generator"]["recheck"] = sorted(set(recheck))
+    if smooth:  # likewise
+        config["generator"]["smooth"] = sorted(set(smooth))
     out = os.fspath(out)
     if not out:
         raise TrajmoeError("--out must not be empty")
@@ -220,7 +230,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         wave = solve.fill_waves(subset, graph)
     else:
         wave = np.where(subset, 0, 1)
-    plan = _Plan(wave, fill_neighbours, per_class, config["generator"].get("recheck", ()))
+    plan = _Plan(wave, fill_neighbours, per_class, config["generator"].get("recheck", ()),
+                 config["generator"].get("smooth", ()))
 
     with backend_obj as be:
         # the state after the last phase, kept in memory from phase to phase (read from disk
@@ -300,16 +311,16 @@ class _Plan:
     """The phases of a run: cold starts (``wave`` 0), the fill waves 1 .. n_fill, sweeps, and,
     with ``recheck`` classes, once the sweeps stop: a recheck, then sweeps again."""
 
-    def __init__(self, wave, fill_k, per_class, recheck=()):
+    def __init__(self, wave, fill_k, per_class, recheck=(), smooth=()):
         self.wave, self.fill_k, self.per_class = wave, fill_k, per_class
-        self.recheck = tuple(recheck)
+        self.recheck, self.smooth = tuple(recheck), tuple(smooth)
         self.subset = wave == 0
         self.n_fill = int(wave.max())
         self.recheck_phase = None  # known when the first sweeps stop
 
     @property
     def needs_labels(self) -> bool:
-        return bool(self.per_class or self.recheck)
+        return bool(self.per_class or self.recheck or self.smooth)
 
     def kind(self, phase: int) -> str:
         if phase == 0:
@@ -446,7 +457,7 @@ def _run_phase(be, phase, spec, library, P, shards, prev, labels, nbrs, system, 
             # the first sweep skips the starts the fill already solved from (unchanged since)
             seen = plan.fill_starts(system, P, prev, labels) if plan.sweep(phase) == 1 else None
             pos, nb = solve.sweep_pairs(prev, nbrs, np.arange(len(P)), labels, plan.per_class,
-                                        seen)
+                                        seen, plan.smooth)
             has_work = np.zeros(len(P), dtype=bool)
             desc = f"sweep {plan.sweep(phase)}"
         pos, nb = np.asarray(pos, dtype=np.int64), np.asarray(nb, dtype=np.int64)

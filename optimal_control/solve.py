@@ -353,19 +353,22 @@ def gather_candidates(state: dict, pos, nb) -> dict:
 
 
 def sweep_pairs(state: dict, nbrs: np.ndarray, rows: np.ndarray, labels=None,
-                per_class: int = 0, seen=None) -> tuple[list[int], list[int]]:
+                per_class: int = 0, seen=None, smooth=()) -> tuple[list[int], list[int]]:
     """A sweep's candidates for the samples ``rows``, as (positions in ``rows``, neighbour
     indices): neighbours (nearest first) that converged and changed, at most ``per_class`` of
     each label when per_class > 0. ``seen``: {sample: the neighbours whose current solutions
     it was already solved from}; those are dropped (after the per-class choice, which they
-    still count in): the same start gives the same result."""
+    still count in): the same start gives the same result. ``smooth``: classes whose samples
+    are re-solved only from neighbours of other classes (also after the per-class choice)."""
     pos, nb = [], []
     live_mask = np.asarray(state["changed"], bool) & np.asarray(state["converged"], bool)
+    smooth = set(smooth)
     for p, i in enumerate(rows):
         live = [int(j) for j in nbrs[i] if live_mask[j]]
         done = seen.get(int(i), ()) if seen else ()
+        own = labels[i] if smooth and labels[i] in smooth else None
         for j in _limit_per_class(live, labels, per_class):
-            if j not in done:
+            if j not in done and (own is None or labels[j] != own):
                 pos.append(p)
                 nb.append(j)
     return pos, nb

@@ -142,6 +142,9 @@ class Sampling:
     their local minima). Once the sweeps stop, every sample of these classes gets the cold
     starts whose initial guess is in one of them (those it has not had), then the sweeps go on
     from what that improved.
+    ``smooth``: expert classes with one local minimum per sample, so that a neighbour's solution
+    of the same class finds nothing new: the sweeps re-solve their samples only from neighbours
+    of other classes (the audit checks it).
     """
 
     lower: tuple[float, ...]
@@ -154,6 +157,7 @@ class Sampling:
     fill: str = "nearest"
     max_sweeps: int = 6
     recheck: tuple[int, ...] = ()
+    smooth: tuple[int, ...] = ()
 
     def grid(self) -> Array:
         axes = [
@@ -849,10 +853,15 @@ def _check_system(s: System) -> None:
         fail("sampling.max_sweeps", f"must be an int >= 0, got {sm.max_sweeps!r}")
     if sm.fill not in FILL_MODES:
         fail("sampling.fill", f"must be one of {', '.join(FILL_MODES)}, got {sm.fill!r}")
-    if not isinstance(sm.recheck, tuple) or not all(
-            isinstance(c, int) and 0 <= c < s.n_experts for c in sm.recheck):
-        fail("sampling.recheck", f"must hold expert classes 0..{s.n_experts - 1}, got "
-             f"{sm.recheck!r}")
+    for fname in ("recheck", "smooth"):
+        classes = getattr(sm, fname)
+        if not isinstance(classes, tuple) or not all(
+                isinstance(c, int) and 0 <= c < s.n_experts for c in classes):
+            fail(f"sampling.{fname}", f"must be a tuple of expert classes 0..{s.n_experts - 1}, "
+                 f"got {classes!r}")
+    if set(sm.recheck) & set(sm.smooth):
+        fail("sampling.smooth", f"shares classes {sorted(set(sm.recheck) & set(sm.smooth))} "
+             "with sampling.recheck")
     if sm.grid_steps is not None and (
         len(sm.grid_steps) != nx or any(st <= 0 for st in sm.grid_steps)
     ):

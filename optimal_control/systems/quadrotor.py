@@ -272,8 +272,10 @@ def make_system() -> System:
             fill="waves",
             max_sweeps=30,
             # through the gap (RLL, RLR) the nearly free yaw leaves many local minima that
-            # neighbours' solutions miss: those samples get both gap guesses cold
+            # neighbours' solutions miss: those samples get both gap guesses cold; around the
+            # outside (LLL, RRR) one minimum per sample: no same-class re-solves
             recheck=(1, 5),
+            smooth=(0, 7),
         ),
         mujoco=MujocoMap(_to_mujoco, _from_mujoco, _ctrl, _state_rate),
         validation=Validation(openloop_horizon=2.0),
