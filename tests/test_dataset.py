@@ -294,3 +294,51 @@ def test_recheck_cold_starts_the_named_classes_and_sweeps_on(tmp_path):
     assert np.all(rc.meta["cost"] <= base.meta["cost"])
     assert (rc.meta["cost"] < base.meta["cost"]).sum() >= info["improved"]
     assert info["best_from_recheck"] == (rc.meta["source_phase"] == k).sum() > 0
+
+
+def test_smooth_classes_are_swept_only_from_other_classes():
+    from optimal_control.solve import sweep_pairs
+
+    rng = np.random.default_rng(0)
+    n = 200
+    labels = rng.integers(0, 3, n)
+    nbrs = np.stack([rng.permutation(np.delete(np.arange(n), i))[:8] for i in range(n)])
+    state = {"changed": rng.random(n) < 0.7, "converged": rng.random(n) < 0.95}
+    rows = np.arange(n)
+    every = set(zip(*sweep_pairs(state, nbrs, rows, labels, 1), strict=True))
+    some = set(zip(*sweep_pairs(state, nbrs, rows, labels, 1, smooth=(0,)), strict=True))
+    dropped = every - some
+    assert some <= every and dropped
+    # exactly the same-class candidates of class-0 samples go
+    assert dropped == {(i, j) for i, j in every if labels[i] == 0 and labels[j] == 0}
+
+
+def test_a_run_stopped_in_its_recheck_resumes_to_the_same_data(tmp_path, monkeypatch):
+    from optimal_control import solve as solve_mod
+
+    class Stop(Exception):
+        pass
+
+    kw = dict(split="validation", n=120, seed=3, shard_size=20, cold_fraction=0.05,
+              fill="waves", per_class=1, workers=1, recheck=(1, 2), progress=False)
+    whole = generate("pendulum", tmp_path / "whole", **kw)
+    real, done = solve_mod.run_task, []
+
+    def stopping(task):
+        if task.get("kind") == "recheck":
+            if len(done) == 2:
+                raise Stop  # the process dies with two of the recheck's shards written
+            done.append(task["indices"][0])
+        return real(task)
+
+    monkeypatch.setattr(solve_mod, "run_task", stopping)
+    try:
+        generate("pendulum", tmp_path / "cut", **kw)
+    except Stop:
+        pass
+    assert len(done) == 2 and not (tmp_path / "cut" / "manifest.json").exists()
+    monkeypatch.setattr(solve_mod, "run_task", real)
+    again = generate("pendulum", tmp_path / "cut", **kw)
+    assert _shard_digests(again) == _shard_digests(whole)
+    assert again.manifest["phases"] == whole.manifest["phases"]
+    assert again.manifest["recheck"]["improved"] == whole.manifest["recheck"]["improved"]
