@@ -48,9 +48,9 @@ def register(sub) -> None:
                    "the nearest cold-solved samples (nearest), or in waves outward from them, "
                    "each from its nearest samples solved before (waves; default: the system's)")
     g.add_argument("--recheck", type=args_.class_list, default=None, metavar="C1,C2|none",
-                   help="expert classes whose samples get those classes' cold starts again once "
-                   "the sweeps stop, the sweeps then going on (default: the system's; none: no "
-                   "recheck)")
+                   help="rugged expert classes: once the sweeps stop, their samples are solved "
+                   "cold from the starts of those classes they have not had, then the sweeps go "
+                   "on (default: the system's; none: no recheck)")
     g.add_argument("--smooth", type=args_.class_list, default=None, metavar="C1,C2|none",
                    help="expert classes whose samples the sweeps re-solve only from neighbours of "
                    "other classes (one local minimum per class; default: the system's)")
