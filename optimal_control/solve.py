@@ -175,11 +175,18 @@ def start_classes(tr, x0) -> np.ndarray:
     return np.asarray(tr.system.classes(Z), dtype=np.int64)
 
 
+def _task_state(task: dict) -> tuple[np.ndarray, dict]:
+    """A fill, sweep or recheck task's parameters, and a copy of its shard's state (with the
+    shard's indices) for the task to update and return."""
+    st = {k: np.array(v, copy=True) for k, v in task["state"].items()}
+    st["index"] = np.asarray(task["indices"], dtype=np.int64)
+    return np.asarray(task["P"], float), st
+
+
 def _run_recheck(tr, task: dict) -> dict:
     """Samples of the rugged classes (``recheck_mask``): the cold starts not tried yet whose
     initial guess is in one of ``classes``. Changed: the samples they made cheaper."""
-    P = np.asarray(task["P"], float)
-    st = {k: np.array(v, copy=True) for k, v in task["state"].items()}
+    P, st = _task_state(task)
     st["changed"][:] = False
     classes = np.asarray(task["classes"])
     for i in np.flatnonzero(task["recheck_mask"]):
@@ -189,7 +196,6 @@ def _run_recheck(tr, task: dict) -> dict:
             st["source_sweep"][i] = int(task["phase"])
             st["source_neighbour"][i] = -1
             st["changed"][i] = True
-    st["index"] = np.asarray(task["indices"], dtype=np.int64)
     return st
 
 
@@ -197,23 +203,19 @@ def _run_fill(tr, task: dict) -> dict:
     """Samples outside the cold subset: warm solves from the nearest cold-solved samples (all
     cold starts as a fallback when none converges). Afterwards every converged sample counts as
     changed, so the first sweep tries all neighbours."""
-    P = np.asarray(task["P"], float)
-    st = {k: np.array(v, copy=True) for k, v in task["state"].items()}
+    P, st = _task_state(task)
     _solve_candidates(tr, st, P, task["candidates"], int(task["phase"]))
     for i in np.flatnonzero(np.asarray(task["fill_mask"]) & ~st["converged"]):
         _cold_starts(tr, st, int(i), P[i])
     st["changed"][:] = st["converged"]
-    st["index"] = np.asarray(task["indices"], dtype=np.int64)
     return st
 
 
 def _run_sweep(tr, task: dict) -> dict:
     """Re-solve each sample of the shard from its candidate neighbours' solutions."""
-    P = np.asarray(task["P"], float)
-    st = {k: np.array(v, copy=True) for k, v in task["state"].items()}
+    P, st = _task_state(task)
     # candidate rows: position in shard, neighbour index, goal, z, lam_x, lam_g
     st["changed"][:] = _solve_candidates(tr, st, P, task["candidates"], int(task["phase"]))
-    st["index"] = np.asarray(task["indices"], dtype=np.int64)
     return st
 
 
