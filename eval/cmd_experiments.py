@@ -1,4 +1,4 @@
-"""``trajmoe evaluate``, ``trajmoe reproduce`` and ``trajmoe view``."""
+"""``trajmoe run``, ``evaluate``, ``reproduce``, ``publish`` and ``view``."""
 
 from __future__ import annotations
 
@@ -74,6 +74,20 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "moe_model, if there]")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser(
+        "publish",
+        help="copy a run's report and figures into the docs as a results page",
+        description="Copy the report of the experiment run in RUN (`trajmoe run` or "
+        "`trajmoe reproduce` wrote it, with the date, commit, command, machine and wall time "
+        "that made it) to TO/NAME.md, its figures, table JSON and stages.json to TO/NAME/, "
+        "the figure links rewritten. The page is the run's own words and numbers.",
+    )
+    p.add_argument("run", type=Path, help="the run's output directory (e.g. runs/pendulum)")
+    p.add_argument("--to", type=Path, default=Path("docs") / "results",
+                   help="results folder [docs/results]")
+    p.add_argument("--name", help="page name [the run directory's name]")
+    p.set_defaults(func=cmd_publish)
 
     p = sub.add_parser(
         "view",
@@ -177,6 +191,14 @@ def cmd_evaluate(args) -> int:
         print(json.dumps(row, indent=2))
     else:
         print(md.read_text())
+    return 0
+
+
+def cmd_publish(args) -> int:
+    from eval.publish import publish
+
+    page = publish(args.run, args.to, args.name)
+    print(f"wrote {page} (figures and data in {page.with_suffix('')})")
     return 0
 
 

@@ -113,9 +113,10 @@ def _fit_in_worker(spec: ModelSpec, train_dir: str, model_dir: str,
 
 
 def fit_all(cfg: ExperimentConfig, system: System, train, models_dir: Path, *,
-            quiet: bool = False) -> None:
+            quiet: bool = False) -> int:
     """Fit the config's models that are not cached yet, ``cfg.workers`` at a time (each model
-    trains on one thread with its own seed, so the result does not depend on the workers)."""
+    trains on one thread with its own seed, so the result does not depend on the workers);
+    returns how many were fitted."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -128,7 +129,7 @@ def fit_all(cfg: ExperimentConfig, system: System, train, models_dir: Path, *,
         except LookupError:
             todo.append(spec)
     if not todo:
-        return
+        return 0
     bar = tqdm(total=len(todo), desc="training", unit="model", disable=quiet)
     if cfg.workers <= 1 or len(todo) == 1:
         for spec in todo:
@@ -145,6 +146,7 @@ def fit_all(cfg: ExperimentConfig, system: System, train, models_dir: Path, *,
                 bar.set_postfix_str(f"{mid} {seconds:.0f} s")
                 bar.update()
     bar.close()
+    return len(todo)
 
 
 def _spec_key(spec: ModelSpec, seed: int, labels: np.ndarray | None) -> dict:
@@ -232,23 +234,35 @@ def _ppo_row(cfg: ExperimentConfig, system: System, region: str, val, tracker, o
     }
 
 
-def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> ExperimentResult:
+def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
+                   command: str | None = None) -> ExperimentResult:
     """Datasets -> the config's models -> validation rollouts (and the oracle's) -> the table
     (``<report name>.md/.json``), figures and an .rrd of every failure plus a sample of
-    successes. Stages already done are reused."""
+    successes. Stages already done are reused. The report opens with the date, the commit, the
+    ``command`` (default: this process's command line), the machine and the wall time."""
     from tqdm import tqdm
 
-    from eval.report import experiment_notes, format_table, stage_table, write_stages, write_table
+    from eval import provenance
+    from eval.report import (
+        experiment_notes,
+        figure_lines,
+        format_table,
+        stage_table,
+        write_stages,
+        write_table,
+    )
     from optimal_control.generate import generate
     from tracking import log_rollouts
 
-    t_start = time.perf_counter()
+    t_start, started = time.perf_counter(), provenance.utc_now()
     system = get_system(cfg.system)
     check_config(cfg, system)
     tracker = cfg.tracker(system)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     clock = StageClock(quiet)
+    reused = [what for what, d in (("training set", "train"), ("validation set", "validation"))
+              if (out / "data" / d / "manifest.json").is_file()]
     # each dataset's row also gets what making it took (perhaps in an earlier run)
     with clock("training set", f"{system.name}: datasets in {out / 'data'}") as row:
         train = generate(cfg.system, str(out / "data" / "train"), split="train",
@@ -281,7 +295,9 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
                f"oracle: tracking the {int(conv.sum())} exact solutions"):
         oracle = rollouts("oracle", Oracle(val.Z[conv]), val.P[conv], {"model": "oracle"})
     with clock(f"training ({len(cfg.models)} models, {cfg.workers} at a time)"):
-        fit_all(cfg, system, train, out / "models", quiet=quiet)
+        trained = fit_all(cfg, system, train, out / "models", quiet=quiet)
+    if trained < len(cfg.models):
+        reused.append(f"{len(cfg.models) - trained} of {len(cfg.models)} models")
     rows, results, models, own_class, abs_error = [], {}, {}, {}, {}
     strict = cfg.report.strict_tolerance
     for spec in cfg.models:
@@ -341,13 +357,18 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False) -> 
                               gate_confidence=confidence, own_class=own_class,
                               abs_error=abs_error)
     notes = experiment_notes(cfg, system, train, models, result)
+    notes += ["", *figure_lines(files, out)]
     result.seconds = time.perf_counter() - t_start
     notes += ["", *stage_table(clock.rows, result.seconds, fits=rows)]
+    record = provenance.run_record(started=started, wall_s=result.seconds, command=command,
+                                   reused=reused)
     name = cfg.report.name or system.name
     js, md = write_table(rows, out, name, notes=notes, tolerance=system.success_tolerance,
-                         title=cfg.report.title or f"{system.name}: rollout success")
+                         title=cfg.report.title or f"{system.name}: rollout success",
+                         header=provenance.header_lines(record))
+    record["report"] = md.name  # what `trajmoe publish` copies
     result.files.update(table_json=str(js), table_md=str(md),
-                        stages=str(write_stages(clock.rows, result.seconds, out)))
+                        stages=str(write_stages(clock.rows, result.seconds, out, run=record)))
     if not quiet:
         print(format_table(rows))
         print(f"\nwrote {md}, {js} and figures/.rrd in {out} ({result.seconds:.0f} s)")

@@ -34,8 +34,10 @@ def _paper_success(r: dict) -> str:
 
 
 def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
-                notes: list[str] = (), tolerance: float | None = None) -> tuple[Path, Path]:
-    """Write ``<name>.json`` (the rows) and ``<name>.md`` (a table, then notes) atomically.
+                notes: list[str] = (), tolerance: float | None = None,
+                header: list[str] = ()) -> tuple[Path, Path]:
+    """Write ``<name>.json`` (the rows) and ``<name>.md`` (the title, the ``header`` lines, a
+    table, then notes) atomically.
 
     Optional columns appear when a row has them: the success at a stricter tolerance
     (``success_strict``), the authors' code's success rate, and the failures by reason when a
@@ -54,7 +56,8 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
     reasons = any(set(r.get("reasons") or {}) - {"ok", "missed"} for r in rows)
     if reasons:
         head.append("failures by reason")
-    lines = [f"# {title}", "", "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    lines = [f"# {title}", "", *header, *([""] if header else []),
+             "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for r in rows:
         cells = [r["id"], _fmt(r["validation_error"]), _fmt(r.get("mse")),
                  f"{r['success']}/{r['n']}"]
@@ -95,13 +98,47 @@ def stage_table(stages: list[dict], total: float, fits: list[dict] = ()) -> list
     return lines
 
 
-def write_stages(stages: list[dict], total: float, out_dir: Path) -> Path:
-    """``stages.json``: the run's stages with their wall and CPU seconds, and the total."""
+def write_stages(stages: list[dict], total: float, out_dir: Path, *,
+                 run: dict | None = None) -> Path:
+    """``stages.json``: the run's stages with their wall and CPU seconds, the total and what
+    made the run (``run``: ``eval.provenance.run_record``)."""
     from optimal_control.dataset import atomic_write_json
 
     path = out_dir / "stages.json"
-    atomic_write_json(str(path), {"wall_s": round(total, 1), "stages": stages})
+    body = {"wall_s": round(total, 1), "stages": stages}
+    if run is not None:
+        body["run"] = run
+    atomic_write_json(str(path), body)
     return path
+
+
+#: Figures a report shows, in order, with their captions (files an experiment writes).
+FIGURE_CAPTIONS = {
+    "success": "Rollout success of every model (beside the paper's, where it has one)",
+    "final_errors": "Final-state error of every tracked rollout against the tolerance",
+    "theta_f": "The final state predicted over the parameter plane (paper Fig. 1b/d)",
+    "clusters": "The training states coloured by each labeling (paper Fig. 1c)",
+    "auto_groups": "The groups `clustering = \"auto\"` found, beside the expert labels",
+    "paths": "Predicted paths seen from above, with the obstacles",
+    "predicted_class": "The validation states by their class and by the gate's pick",
+}
+
+
+def figure_lines(files: dict[str, str], out_dir: Path) -> list[str]:
+    """Markdown lines embedding the run's PNG figures (paths relative to the report, which
+    lies in ``out_dir``): the common ones first, then the system's own."""
+    pngs = {k: Path(v) for k, v in files.items() if str(v).endswith(".png")}
+    order = [k for k in FIGURE_CAPTIONS if k in pngs] + sorted(k for k in pngs
+                                                               if k not in FIGURE_CAPTIONS)
+    if not order:
+        return []
+    lines = ["## Figures"]
+    for key in order:
+        path = pngs[key]
+        rel = os.path.relpath(path, out_dir)
+        caption = FIGURE_CAPTIONS.get(key, path.stem.replace("_", " "))
+        lines += ["", f"{caption}:", "", f"![{path.stem}]({rel})"]
+    return lines
 
 
 def format_table(rows: list[dict]) -> str:
