@@ -146,7 +146,7 @@ def format_info(i: dict) -> str:
     if i.get("recheck"):
         r = i["recheck"]
         lines.append(f"  recheck    classes {', '.join(map(str, r['classes']))}: "
-                     f"{r['solves_this_session']} cold solves (by the session that ran it), "
+                     f"{r['solves_this_session']} cold solves (by the process that ran it), "
                      f"{r['improved']} samples improved; best found by it: "
                      f"{r['best_from_recheck']}")
     if i.get("warm_solves") is not None:

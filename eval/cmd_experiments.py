@@ -83,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "that made it) to TO/NAME.md, its figures, table JSON and stages.json to TO/NAME/, "
         "the figure links rewritten. The page is the run's own words and numbers.",
     )
-    p.add_argument("run", type=Path, help="the run's output directory (e.g. runs/pendulum)")
+    p.add_argument("run", type=Path, help="the run's output directory (a --out of run/reproduce)")
     p.add_argument("--to", type=Path, default=Path("docs") / "results",
                    help="results folder [docs/results]")
     p.add_argument("--name", help="page name [the run directory's name]")

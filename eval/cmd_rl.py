@@ -91,11 +91,11 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from eval.rl import evaluate
+    from eval.rl import evaluate_run
 
     if args.n is not None and args.n < 1:
         raise TrajmoeError(f"--n must be a positive integer, got {args.n}")
-    rep = evaluate(args.model, n=args.n, seed=args.seed, nthread=args.threads)
+    rep = evaluate_run(args.model, n=args.n, seed=args.seed, nthread=args.threads)
     if args.json:
         print(json.dumps(rep, indent=1))
     else:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
 from pathlib import Path
 
@@ -40,7 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hidden", type=str, help="SNN hidden widths, e.g. 300 or 200,200")
     p.add_argument("--classifier-hidden", type=str, help="classifier hidden widths, e.g. 50")
     p.add_argument("--regressor-hidden", type=str,
-                   help="regressor hidden widths, e.g. 20, or scaled:H")
+                   help="regressor hidden widths, e.g. 20, or the authors' rules scaled:H "
+                   "(one layer) and scaled2:W (two layers; see moe.regressor_widths)")
     p.add_argument("--max-epochs", type=args_.positive_int, help="epoch budget of each stage")
     p.add_argument("--seed", type=args_.seed, default=0, help="[0]")
     p.add_argument("--overwrite", action="store_true", help="replace an existing model")
@@ -50,12 +52,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _widths(text: str | None, flag: str):
     if text is None:
         return None
-    if text.startswith("scaled:"):
+    if flag == "--regressor-hidden" and re.fullmatch(r"scaled2?:[1-9][0-9]*", text):
         return text
     try:
         return tuple(int(t) for t in text.split(","))
     except ValueError:
-        raise TrajmoeError(f"{flag} must be comma-separated ints, got {text!r}") from None
+        rules = ", or scaled:H / scaled2:W" if flag == "--regressor-hidden" else ""
+        raise TrajmoeError(f"{flag} must be comma-separated ints{rules}, got {text!r}") from None
 
 
 SIZE_FLAGS = {"snn": (("hidden", "--hidden"),),

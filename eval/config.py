@@ -16,6 +16,7 @@ Layout (every table optional except ``system`` and ``[[models]]``)::
                 system), k (MoE: experts), and any parameter of the estimator (``get_params()``)
 
 An unknown key anywhere is a TrajmoeError naming the key, the file and the nearest valid key.
+Every key with its default and meaning: docs/configs.md (``eval.config_reference`` writes it).
 """
 
 from __future__ import annotations
@@ -41,37 +42,68 @@ AUTHORS_CODE_KEYS = ("success_rate",)
 
 @dataclass(frozen=True)
 class DataSettings:
-    train_n: int | None = None       # training samples [the system's default]
-    validation_n: int | None = None  # validation samples [the system's default]
-    # share of the validation states solved from every cold start, the rest filled warm from
-    # them and swept (`trajmoe generate --cold-fraction`) [all when n <= the system's
-    # cold_samples]
+    """[data]: the experiment's datasets (made by ``trajmoe generate``'s machinery).
+
+    Args:
+        train_n: Training samples; default the system's (``Sampling.train_n``, or its grid).
+        validation_n: Validation states; default the system's (``Sampling.validation_n``).
+        validation_cold_fraction: Share of the validation states solved from every cold start,
+            the rest filled warm from them and swept (``trajmoe generate --cold-fraction``);
+            default all when n is at most the system's ``cold_samples``.
+    """
+
+    train_n: int | None = None
+    validation_n: int | None = None
     validation_cold_fraction: float | None = None
 
 
 @dataclass(frozen=True)
 class RerunSettings:
-    successes_logged: int = 5    # successes logged per model (a seeded sample)
-    failures_logged: int = 100   # failures logged per model (a seeded sample when more)
+    """[rerun]: what the experiment's ``.rrd`` holds.
+
+    Args:
+        successes_logged: Successful rollouts logged per model (a seeded sample).
+        failures_logged: Failed rollouts logged per model (a seeded sample when there are more).
+    """
+
+    successes_logged: int = 5
+    failures_logged: int = 100
 
 
 @dataclass(frozen=True)
 class ReportSettings:
-    name: str | None = None   # file stem of the table [the system's name]
-    title: str | None = None  # heading of the Markdown table ["<system>: rollout success"]
-    strict_tolerance: float | None = None  # a second, stricter success column (e.g. 0.1)
-    notes: tuple[str, ...] = ()  # lines under the table (e.g. where we differ on purpose)
+    """[report]: the experiment's Markdown and JSON table.
+
+    Args:
+        name: File stem of the table (``<name>.md``, ``<name>.json``); default the system's name.
+        title: Heading of the Markdown report; default ``"<system>: rollout success"``.
+        strict_tolerance: A second, stricter success column (e.g. 0.1).
+        notes: Lines under the table (e.g. where the experiment differs from the paper on
+            purpose, and why).
+    """
+
+    name: str | None = None
+    title: str | None = None
+    strict_tolerance: float | None = None
+    notes: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
 class RLSettings:
     """[rl]: PPO (the deep-RL baseline, the ``rl`` extra) trained per region of the system's RL
     task and evaluated on the experiment's validation states (region ``full``) or seeded
-    states of the region; one table row ``ppo-<region>`` each."""
+    states of the region; one table row ``ppo-<region>`` each.
+
+    Args:
+        regions: Regions of the system's RL task (``RLTask.regions``; ``full`` is the sampling
+            box).
+        steps: Training budget per region, in environment steps.
+        n_envs: Parallel environments.
+    """
 
     regions: tuple[str, ...] = ("full",)
-    steps: int = 100_000       # training budget per region, in environment steps
-    n_envs: int = 8            # parallel environments
+    steps: int = 100_000
+    n_envs: int = 8
 
 
 @dataclass(frozen=True)
@@ -94,6 +126,21 @@ class ModelSpec:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
+    """One experiment: a system, its datasets, the models (rows) and how they are judged.
+
+    Args:
+        system: A registered system (``trajmoe systems`` lists them) or a plugin file
+            ``path/to/file.py:factory``.
+        models: The ``[[models]]`` rows (at least one).
+        seed: Seed of the datasets, the models and the ``.rrd``'s sample of rollouts.
+        workers: Processes for datasets and training, threads for rollouts (``--workers``).
+        data: The ``[data]`` table.
+        tracking: The ``[tracking]`` table: values over the system's ``TrackingSettings``.
+        rerun: The ``[rerun]`` table.
+        report: The ``[report]`` table.
+        rl: The ``[rl]`` table (no PPO rows without it).
+    """
+
     system: str
     models: tuple[ModelSpec, ...]
     seed: int = 0

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from optimal_control.files import atomic_path
 
 
 @dataclass(frozen=True)
@@ -108,16 +109,13 @@ _RESULT_ARRAYS = ("final_state", "error", "success", "reason", "steps", "horizon
 
 
 def save_rollouts(path: Path, res, key: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
     arrays = {k: np.asarray(getattr(res, k)) for k in _RESULT_ARRAYS
               if getattr(res, k, None) is not None}
-    np.savez(tmp, **arrays,
-             meta=np.asarray(json.dumps({"key": key, "system_name": res.system_name,
-                                         "control_period": res.control_period,
-                                         "settings": res.settings})))
-    os.replace(tmp, path)
+    meta = json.dumps({"key": key, "system_name": res.system_name,
+                       "control_period": res.control_period, "settings": res.settings})
+    # through a file object: np.savez would append ".npz" to a file name without it
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays, meta=np.asarray(meta))
 
 
 def load_rollouts(path: Path, key: dict):

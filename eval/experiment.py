@@ -32,10 +32,10 @@ def check_config(cfg: ExperimentConfig, system: System) -> None:
     """What the config asks of the system exists (before any work): every custom MoE's
     ``labels`` is a labeling of the system, every [rl] region a region of its RL task."""
     if cfg.rl is not None:
-        from eval.rl.training import _require_rl
+        from eval.rl.training import require_rl
         from tracking.gym_env import region_bounds
 
-        _require_rl()
+        require_rl()
         for region in cfg.rl.regions:
             region_bounds(system, region)
     for spec in cfg.models:

@@ -64,12 +64,14 @@ def final_state_errors(errors: dict[str, np.ndarray], tolerance: float, path: Pa
 
 
 def success_bars(rows: list[dict], path: Path, *, title: str) -> Path:
-    """Success count per model beside the paper's, the authors' code's (its published rate
-    times n, when a row has one) and the oracle's, each bar labelled with its count."""
+    """Success count per model beside the paper's (when a row has one), the authors' code's (its
+    published rate times n, likewise) and the oracle's, each bar labelled with its count; the
+    legend names only what is drawn."""
     fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(rows)), 4))
     x = np.arange(len(rows))
-    bars = {"trajmoe": [r["success"] for r in rows],
-            "paper": [r.get("paper_success") or 0 for r in rows]}
+    bars = {"trajmoe": [r["success"] for r in rows]}
+    if any(r.get("paper_success") is not None for r in rows):
+        bars["paper"] = [r.get("paper_success") or 0 for r in rows]
     if any(r.get("authors_code_success_rate") is not None for r in rows):
         bars["authors' code"] = [round((r.get("authors_code_success_rate") or 0) * r["n"])
                                  for r in rows]
@@ -79,8 +81,9 @@ def success_bars(rows: list[dict], path: Path, *, title: str) -> Path:
                        alpha=1.0 if i == 0 else 0.6)
         ax.bar_label(drawn, labels=[str(v) if v else "" for v in values], fontsize=7,
                      rotation=90, padding=2)
-    if rows:
+    if rows and rows[0].get("oracle_success") is not None:
         ax.axhline(rows[0]["oracle_success"], color="k", lw=1, ls=":", label="oracle")
+    if rows:
         ax.set_ylim(0, 1.25 * rows[0]["n"])
     ax.set_xticks(x, [r["id"] for r in rows], rotation=30, ha="right")
     ax.set_ylabel(f"success out of {rows[0]['n'] if rows else 0}")

@@ -1,7 +1,8 @@
 """What made a result: the date, the commit, the command, the machine and the wall time.
 
-Every report a run writes opens with these (``header_lines``), and ``stages.json`` keeps them
-(``run_record``), so that a figure copied from a report can always be traced to its run.
+Every report a run writes opens with these (``header_lines``), and the run's ``stages.json``
+keeps them under ``"run"`` with the report's file name, so that a figure copied from a report can
+always be traced to its run; ``trajmoe publish`` reads them there to find the report.
 """
 
 from __future__ import annotations

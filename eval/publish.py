@@ -1,8 +1,9 @@
 """``trajmoe publish``: a run's report, as the run wrote it, becomes a results page.
 
 The page is the report's Markdown with its figures copied beside it (``<to>/<name>/``) and
-their links rewritten; the table's JSON and ``stages.json`` travel with them, so the page's
-figures and its provenance (date, commit, command, machine, wall time) are the run's own.
+their links rewritten; the report's JSON and ``stages.json`` (which records what made the run)
+travel with them, so the page's figures and its provenance (date, commit, command, machine, wall
+time) are the run's own.
 """
 
 from __future__ import annotations
@@ -12,26 +13,26 @@ import re
 from pathlib import Path
 
 from optimal_control.errors import TrajmoeError
+from optimal_control.files import atomic_write_bytes
 
 FIGURE_LINK = re.compile(r"!\[([^\]]*)\]\(([^)\s]+\.png)\)")
 
 
 def publish(run_dir: Path, to: Path, name: str | None = None) -> Path:
     """Copy the report of the experiment run in ``run_dir`` to ``<to>/<name>.md`` (default name:
-    the run directory's) with its figures, table JSON and stages under ``<to>/<name>/``."""
-    from optimal_control.dataset import atomic_write_bytes
-
+    the run directory's) with its figures and data files under ``<to>/<name>/``."""
     run_dir, to = Path(run_dir), Path(to)
     stages = run_dir / "stages.json"
-    if not stages.is_file():
-        raise TrajmoeError(f"{run_dir} holds no finished experiment run (no stages.json); run "
-                           "`trajmoe run` or `trajmoe reproduce` into it first")
-    record = json.loads(stages.read_text(encoding="utf-8")).get("run") or {}
-    report = run_dir / record.get("report", "")
+    record = json.loads(stages.read_text(encoding="utf-8")).get("run") \
+        if stages.is_file() else None
+    if not record:
+        raise TrajmoeError(f"{run_dir} holds no report that says what made it (no stages.json "
+                           "with a run record): run `trajmoe run` or `trajmoe reproduce` into "
+                           "it first (a run by an older trajmoe: rerun it, which reuses what is "
+                           "done)")
+    report = run_dir / str(record.get("report", ""))
     if not record.get("report") or not report.is_file():
-        raise TrajmoeError(f"{run_dir}: its report does not say what made it (written by an "
-                           "older trajmoe); rerun the experiment into it, which reuses what "
-                           "is done, then publish")
+        raise TrajmoeError(f"{stages}: its report {record.get('report')!r} is missing")
     name = name or run_dir.resolve().name
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", name):
         raise TrajmoeError(f"--name {name!r}: use letters, digits, '.', '_' or '-'")
@@ -48,7 +49,8 @@ def publish(run_dir: Path, to: Path, name: str | None = None) -> Path:
     page_text = FIGURE_LINK.sub(relink, text)
     assets = to / name
     assets.mkdir(parents=True, exist_ok=True)
-    for src in [*figures, report.with_suffix(".json"), stages]:
+    data = [report.with_suffix(".json"), stages]
+    for src in [*figures, *data]:
         if src.is_file():
             atomic_write_bytes(str(assets / src.name), src.read_bytes())
     kept = {f.name for f in figures}

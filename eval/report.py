@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from optimal_control.files import atomic_write_json, atomic_write_text
+
 TOLERANCES = (0.5, 1.0, 2.0, 5.0)  # multiples of the system's success tolerance
 
 COLUMNS = ("id", "validation_error", "mse", "success", "n", "oracle_success",
@@ -75,9 +77,7 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
     if notes:
         lines += ["", *notes]
     for path, text in ((js, json.dumps(rows, indent=2) + "\n"), (md, "\n".join(lines) + "\n")):
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+        atomic_write_text(path, text)
     return js, md
 
 
@@ -101,9 +101,7 @@ def stage_table(stages: list[dict], total: float, fits: list[dict] = ()) -> list
 def write_stages(stages: list[dict], total: float, out_dir: Path, *,
                  run: dict | None = None) -> Path:
     """``stages.json``: the run's stages with their wall and CPU seconds, the total and what
-    made the run (``run``: ``eval.provenance.run_record``)."""
-    from optimal_control.dataset import atomic_write_json
-
+    made the run (``run``: ``eval.provenance.run_record`` with the report's file name)."""
     path = out_dir / "stages.json"
     body = {"wall_s": round(total, 1), "stages": stages}
     if run is not None:

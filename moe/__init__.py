@@ -5,10 +5,19 @@
 >>> model.predict(P[:5]).shape  # doctest: +SKIP
 (5, 75)
 
+What a script uses: the estimators ``SNN`` and ``MoE`` (scikit-learn conventions: ``fit(P, Z)``,
+``predict(P)``, ``save(directory)``) and ``load_model(directory)``; ``regressor_widths`` (each
+expert's hidden widths from its share of the data); the clusterings behind
+``MoE(clustering=...)``: ``cluster_trajectories`` (k-means on the trajectories) and
+``find_continuous_groups`` (``auto``, with its ``GroupReport``); training progress
+(``EpochReport``, ``TqdmProgress``); the errors (``MoEError``, ``ModelFileError``,
+``NotFittedError``).
+
 This package imports none of the other trajmoe packages.
 """
 
 from moe.base import load_model
+from moe.clustering import GroupReport, cluster_trajectories, find_continuous_groups
 from moe.errors import ModelFileError, MoEError, NotFittedError
 from moe.mixture import MoE, regressor_widths
 from moe.snn import SNN
@@ -19,6 +28,9 @@ __all__ = [
     "SNN",
     "load_model",
     "regressor_widths",
+    "cluster_trajectories",
+    "find_continuous_groups",
+    "GroupReport",
     "EpochReport",
     "TqdmProgress",
     "MoEError",

@@ -37,6 +37,7 @@ WEIGHTS = "weights.bin"
 
 def package_versions() -> dict[str, str]:
     """Versions of Python and the packages that shape a trained model."""
+    # its own, not optimal_control.files.package_versions: moe imports no other trajmoe package
     versions = {"python": platform.python_version()}
     for dist in ("numpy", "torch", "scikit-learn", "trajmoe"):
         try:
@@ -98,6 +99,7 @@ def write_model(
             "arrays": index,
         },
     }
+    # the whole directory renamed at once; its own code, as moe imports no other trajmoe package
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
     try:
         _write_synced(tmp / WEIGHTS, bytes(blob))

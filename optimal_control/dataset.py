@@ -24,13 +24,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from optimal_control.errors import TrajmoeError
+from optimal_control.files import atomic_write_bytes, atomic_write_json  # noqa: F401 (old path)
 
 FORMAT = "trajmoe-dataset"
 FORMAT_VERSION = 1
@@ -39,27 +39,6 @@ MANIFEST = "manifest.json"
 
 class DatasetError(TrajmoeError):
     """A dataset directory is missing, incomplete, corrupted or does not match its system."""
-
-
-# -- atomic files ------------------------------------------------------------------------------
-def atomic_write_bytes(path: str, data: bytes) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_json(path: str, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
 
 
 def sha256_file(path: str) -> str:

@@ -16,14 +16,14 @@ import platform
 import shutil
 import sys
 import time
-from importlib import metadata
 
 import numpy as np
 
 from optimal_control import dataset as ds_mod
 from optimal_control import solve
-from optimal_control.dataset import DatasetError, atomic_write_json, write_arrays
+from optimal_control.dataset import DatasetError, write_arrays
 from optimal_control.errors import TrajmoeError
+from optimal_control.files import TMP_PREFIX, atomic_path, atomic_write_json, package_versions
 from optimal_control.ocp import COLD_OPTIONS, WARM_OPTIONS
 from optimal_control.system import FILL_MODES
 
@@ -32,21 +32,13 @@ DEFAULT_PER_CLASS = 2  # candidates per expert class in the fill and sweeps of l
 STATE_KEYS = ("z", "lam_x", "lam_g", "cost", "goal", "start", "converged", "source_sweep",
               "source_neighbour", "changed", "n_warm", "warm_iterations", "warm_failed",
               "warm_time", "start_status", "start_iterations", "start_cost", "start_time")
+# what a manifest's "versions" records, beside Python
+DATASET_PACKAGES = ("trajmoe", "casadi", "mujoco", "numpy", "scipy", "pyarrow", "scikit-learn")
 
 
 def default_shard_size(n: int) -> int:
     """Rows per shard: a function of n only (never of the worker count)."""
     return int(min(500, max(16, math.ceil(n / 24))))
-
-
-def _versions() -> dict:
-    out = {"python": platform.python_version()}
-    for pkg in ("trajmoe", "casadi", "mujoco", "numpy", "scipy", "pyarrow", "scikit-learn"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = None
-    return out
 
 
 class _Progress:
@@ -205,7 +197,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         atomic_write_json(run_path, config)
     for root, _, files in os.walk(out):  # leftovers of writes a kill interrupted
         for fname in files:
-            if fname.startswith(".tmp-"):
+            if fname.startswith(TMP_PREFIX):
                 os.unlink(os.path.join(root, fname))
 
     clock = _Clock(work)  # before the compiler: the wall time includes it
@@ -373,7 +365,7 @@ def _same(a: dict, b: dict) -> bool:
 
 
 class _Clock:
-    """Wall time accumulated over every session of a run (survives kills)."""
+    """Wall time accumulated over every process that worked on a run (survives kills)."""
 
     def __init__(self, work: str):
         self.path = os.path.join(work, "elapsed.json")
@@ -508,11 +500,11 @@ def _run_phase(be, phase, spec, library, P, shards, prev, labels, nbrs, system, 
             solves -= int((prev["start_status"][res["index"]] != solve.NOT_TRIED).sum())
         bar.update(int(counted[res["index"]].sum()), failed=failed)
     bar.close()
-    for s in set(range(len(shards))) - set(parts):  # written by an earlier session
+    for s in set(range(len(shards))) - set(parts):  # written by an earlier process (a killed run)
         parts[s] = _load_phase(pdir, [shards[s]], first=s)
     state = {key: np.concatenate([parts[s][key] for s in range(len(shards))])
              for key in STATE_KEYS}
-    # counts over the whole phase (also the shards done in an earlier session)
+    # counts over the whole phase (also the shards done by an earlier process)
     summary = {"phase": phase, "kind": kind,
                "failed": int((~state["converged"] & solved).sum()),
                "improved": int(state["changed"].sum()) if kind in ("sweep", "recheck") else None,
@@ -527,12 +519,11 @@ def _run_phase(be, phase, spec, library, P, shards, prev, labels, nbrs, system, 
 
 def _link(src: str, dst: str):
     """``dst`` as a hard link to ``src`` (a copy where links are not possible), atomically."""
-    tmp = os.path.join(os.path.dirname(dst), f".tmp-{os.path.basename(dst)}")
-    try:
-        os.link(src, tmp)
-    except OSError:
-        shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
+    with atomic_path(dst) as tmp:
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
 
 
 def _labels(system, state, before=None, labels=None) -> np.ndarray:
@@ -591,7 +582,7 @@ def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, wor
         "format": ds_mod.FORMAT, "format_version": ds_mod.FORMAT_VERSION,
         **config,
         "settings": system.settings(),
-        "versions": _versions(),
+        "versions": package_versions(DATASET_PACKAGES),
         "counts": {
             "samples": int(len(P)), "converged": int(conv.sum()),
             "failed": int((~conv).sum()), "cold_samples": cold_samples,
@@ -601,7 +592,7 @@ def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, wor
             "starts_per_sample": len(system.ocp.starts),
             "cold_solves": int((state["start_status"] != solve.NOT_TRIED).sum()),
             "warm_solves": int(state["n_warm"].sum()),
-            # CasADi "NaN detected" warnings, counted instead of printed (by the session that
+            # CasADi "NaN detected" warnings, counted instead of printed (by the process that
             # completed each phase)
             "nan_warnings": nan_warnings,
         },

@@ -342,3 +342,36 @@ def test_a_run_stopped_in_its_recheck_resumes_to_the_same_data(tmp_path, monkeyp
     assert _shard_digests(again) == _shard_digests(whole)
     assert again.manifest["phases"] == whole.manifest["phases"]
     assert again.manifest["recheck"]["improved"] == whole.manifest["recheck"]["improved"]
+
+
+def test_atomic_writers_rename_into_place_and_leave_nothing_on_failure(tmp_path):
+    from optimal_control.files import (
+        atomic_path,
+        atomic_write_bytes,
+        atomic_write_json,
+        atomic_write_text,
+    )
+
+    atomic_write_json(tmp_path / "a" / "x.json", {"b": 1, "a": [2]})
+    assert (tmp_path / "a" / "x.json").read_text() == '{\n "a": [\n  2\n ],\n "b": 1\n}\n'
+    atomic_write_text(tmp_path / "t.md", "é\n")
+    assert (tmp_path / "t.md").read_text(encoding="utf-8") == "é\n"
+    atomic_write_bytes(tmp_path / "t.md", b"new")  # replaces
+    assert (tmp_path / "t.md").read_bytes() == b"new"
+    # the umask's permissions, not mkstemp's 0600
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "t.md").stat().st_mode & 0o777 == 0o666 & ~umask
+    with atomic_path(tmp_path / "r.npz") as tmp:
+        assert tmp.endswith("r.npz") and not os.path.exists(tmp)
+        np.savez(tmp, x=np.arange(3))
+    np.testing.assert_array_equal(np.load(tmp_path / "r.npz")["x"], np.arange(3))
+    with pytest.raises(RuntimeError), atomic_path(tmp_path / "torn.bin") as tmp:
+        open(tmp, "wb").write(b"half")
+        raise RuntimeError("killed")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["a", "r.npz", "t.md", "x.json"]
+
+
+def test_manifest_versions_keep_their_packages(reference):
+    assert set(reference.manifest["versions"]) == {
+        "python", "trajmoe", "casadi", "mujoco", "numpy", "scipy", "pyarrow", "scikit-learn"}

@@ -96,12 +96,39 @@ def test_rollout_cache_round_trips_and_checks_its_key(small_data, tmp_path):
     assert load_rollouts(path, {"model": "b"}) is None  # another model: recompute
 
 
+def test_rollout_cache_is_written_atomically_under_any_name(small_data, tmp_path):
+    from tracking import Tracker
+
+    _, _, val = small_data
+    res = Tracker(val.system).rollout_batch(val.P[:2], val.Z[:2], workers=1)
+    path = tmp_path / "cache" / "rollouts"  # no .npz: np.savez must not rename it
+    save_rollouts(path, res, {"model": "a"})
+    assert load_rollouts(path, {"model": "a"}) is not None
+    assert sorted(p.name for p in path.parent.iterdir()) == ["rollouts"]
+
+
+@pytest.mark.parametrize("paper", [False, True])
+def test_success_bars_name_only_what_they_draw(tmp_path, monkeypatch, paper):
+    """A plugin's rows have no paper figures: no "paper" legend entry then."""
+    from eval import figures
+
+    drawn = []
+    monkeypatch.setattr(figures, "_save", lambda fig, path: drawn.append(fig) or path)
+    rows = [{"id": m, "success": k, "n": 100, "oracle_success": 98,
+             **({"paper_success": 90} if paper else {})} for m, k in (("snn", 70), ("moe", 97))]
+    figures.success_bars(rows, tmp_path / "success.png", title="t")
+    legend = {t.get_text() for t in drawn[0].axes[0].get_legend().get_texts()}
+    assert legend == ({"trajmoe", "paper", "oracle"} if paper else {"trajmoe", "oracle"})
+    bars = [b for c in drawn[0].axes[0].containers for b in c]
+    assert len(bars) == (4 if paper else 2)
+
+
 def test_configs_load_and_flags_override():
     cfg = ExperimentConfig.load("pendulum")
     assert [m.id for m in cfg.models] == [
         "snn", "moe-custom", "moe-random", "moe-kmeans-3", "moe-kmeans-4", "moe-kmeans-10",
         "moe-custom-argmax", "moe-custom-softmax-1.0", "moe-custom-softmax-0.1", "moe-auto"]
-    # the authors' code's sizes (issue 14), the coupled MoE's own
+    # the authors' code's sizes, the coupled MoE's own
     assert cfg.models[1].params["classifier_hidden"] == [100]
     assert cfg.models[1].params["regressor_hidden"] == "scaled:300"
     assert (cfg.models[2].params["k"], cfg.models[2].params["regressor_hidden"]) == (5, [60])
@@ -185,6 +212,12 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
                  "success.png", "fig1c_auto_groups.png"):
         assert (out / name).stat().st_size > 0, name
     md = (out / "table1.md").read_text()
+    # what made it: date, commit, command, machine and wall time, in the report and stages.json
+    run = json.loads((out / "stages.json").read_text())["run"]
+    assert md.splitlines()[2] == "| date | commit | command | machine | wall time |"
+    assert f"| {run['date']} | {run['commit']} |" in md and run["reused"] == []
+    assert run["report"] == "table1.md" and "CPUs" in run["machine"]
+    assert "![success](success.png)" in md  # the figures, linked beside the report
     assert "moe-kmeans-4: clusters against the expert classes" in md
     # the system's tolerance, the stricter one beside it, the authors' code, the notes
     assert "| success (< 0.5) | success (< 0.1) |" in md and "| authors' code |" in md
@@ -226,6 +259,8 @@ def test_reproduce_pendulum_smoke_writes_everything_and_caches(tmp_path):
     t0 = time.perf_counter()
     again = run_config(cfg, out, quiet=True)
     assert again.rows == first.rows
+    reused = json.loads((out / "stages.json").read_text())["run"]["reused"]
+    assert reused == ["training set", "validation set", "3 of 3 models"]
     assert time.perf_counter() - t0 < first.seconds
 
 

@@ -43,6 +43,32 @@ def test_make_by_id_and_observation_layout(vehicle):
     np.testing.assert_allclose(obs, [np.sin(0.3), np.cos(0.3), -0.7], rtol=1e-6)
 
 
+def test_importing_the_env_module_builds_no_system():
+    """Registration is by name: a system (its MJCF compiled) is built when its env is made."""
+    import subprocess
+    import sys
+
+    code = ("import gymnasium, tracking.gym_env\n"
+            "from optimal_control.registry import default_registry\n"
+            "installed = default_registry()\n"
+            "assert installed._entries == {}, sorted(installed._entries)\n"
+            "assert 'trajmoe/Pendulum-v0' in gymnasium.registry\n"
+            "assert 'trajmoe/Vehicle-v0' in gymnasium.registry\n"
+            "gymnasium.make('trajmoe/Pendulum-v0')\n"
+            "assert sorted(installed._entries) == ['pendulum'], sorted(installed._entries)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_register_envs_with_build_registers_every_rl_task_id(vehicle):
+    from gymnasium.envs.registration import registry
+
+    gym_env.register_envs(build=True)
+    assert vehicle.rl_task.env_id in registry
+    assert registry[vehicle.rl_task.env_id].kwargs == {"system": "vehicle"}
+
+
 def test_one_step_equals_mujoco_with_the_same_ctrl(vehicle):
     env = SystemEnv("vehicle", "full")
     x0, u = np.array([3.0, -2.0, 1.0, 2.0]), np.array([0.5, -3.0])
@@ -140,7 +166,7 @@ def test_train_resume_evaluate_and_cli(tmp_path, monkeypatch):
     import tempfile
 
     import eval.cli
-    from eval.rl import evaluate, latest_checkpoint, read_curve, train
+    from eval.rl import evaluate_run, latest_checkpoint, read_curve, train
 
     system_tmp = tmp_path / "system-tmp"
     system_tmp.mkdir()
@@ -163,6 +189,8 @@ def test_train_resume_evaluate_and_cli(tmp_path, monkeypatch):
     cfg2 = json.loads((out / "config.json").read_text())
     assert cfg2["timesteps"] == 3072 and cfg2["wall_time"] > 0
     assert "1024" in cfg2["checkpoint_wall_time"]
+    assert {"python", "stable-baselines3", "gymnasium", "torch"} <= set(cfg2["versions"])
+    assert not [p.name for p in out.rglob(".tmp-*")]  # every file renamed into place
     curve = read_curve(out)
     steps = [c["timesteps"] for c in curve]
     assert steps == sorted(steps) and steps[-1] == 3072
@@ -172,7 +200,7 @@ def test_train_resume_evaluate_and_cli(tmp_path, monkeypatch):
     with pytest.raises(TrajmoeError, match="different PPO run"):
         train("small", out=out, steps=3072, progress=False, seed=5, hyperparams=TINY)
 
-    rep = evaluate(out, n=20)
+    rep = evaluate_run(out, n=20)
     assert rep["n"] == 20 and 0 <= rep["success"] <= 20 and rep["region"] == "small"
 
     assert eval.cli.main(["ppo", "evaluate", "--model", str(out), "--n", "10", "--json"]) == 0
@@ -195,6 +223,15 @@ def test_reproduce_rl_writes_figures(tmp_path):
     for name in ("fig4_learning_curve.png", "fig5_success.png", "fig4_learning_curve.json",
                  "fig5_success.json", "rl_results.json"):
         assert (tmp_path / name).stat().st_size > 0
+    # the report page says what made it, and `trajmoe publish` takes it with its figures
+    page = (tmp_path / "rl.md").read_text()
+    assert "| date | commit | command | machine | wall time |" in page
+    assert f"| small | 1,024 | {row['ppo_success']}/10 | 200/200 |" in page
+    from eval.publish import publish
+
+    published = publish(tmp_path, tmp_path / "docs", name="rl")
+    assert "![fig5_success](rl/fig5_success.png)" in published.read_text()
+    assert (tmp_path / "docs" / "rl" / "fig4_learning_curve.png").is_file()
     res = write_rl_report(tmp_path, moe_success={"small": (9, 10)}, echo=lines.append)
     assert res["regions"][0]["moe_success"] == 9
     assert "9/10" in lines[-1] and "200/200" in lines[-1]

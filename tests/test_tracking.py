@@ -159,3 +159,44 @@ def test_tracker_validates_its_inputs(pend):
     with pytest.raises(ValueError, match="2 entries"):
         tr.rollout_batch(np.zeros((1, 3)), np.zeros((1, 75)))
     assert tr.physics_per_control == 10
+
+
+def _reasons_assigned_in_rollouts() -> set[str]:
+    """Every string tracking/rollout.py stores in a ``reason`` array (or names it from)."""
+    import ast
+    import inspect
+
+    import tracking.rollout
+
+    found = set()
+    for node in ast.walk(ast.parse(inspect.getsource(tracking.rollout))):
+        if not isinstance(node, ast.Assign):
+            continue
+        names = {t.id if isinstance(t, ast.Name) else getattr(t.value, "id", None)
+                 for t in node.targets if isinstance(t, (ast.Name, ast.Subscript))}
+        if "reason" in names:
+            found |= {c.value for c in ast.walk(node.value)
+                      if isinstance(c, ast.Constant) and isinstance(c.value, str) and c.value}
+    return found
+
+
+def test_every_reason_a_rollout_can_give_is_in_REASONS():
+    found = _reasons_assigned_in_rollouts()
+    assert {"ok", "missed", "collision", "invalid-reference"} <= found  # the reading works
+    assert found <= set(tracking.REASONS), found - set(tracking.REASONS)
+
+
+def test_a_collision_rollout_ends_with_a_known_reason():
+    """A reference straight through the quadrotor's back cylinder: reason ``collision``."""
+    from optimal_control.systems import quadrotor as quad
+
+    system = quad.make_system()
+    tf = 4.0
+    X = np.zeros((system.n_knots, system.nx))
+    X[:, 1] = np.linspace(-5.5, 0.0, system.n_knots)
+    X[:, 2] = 1.5
+    X[1:-1, 4] = 5.5 / tf
+    Z = system.pack(X, np.full((system.n_knots - 1, system.nu), quad.HOVER_THRUST), tf)
+    res = tracking.Tracker(system).rollout_batch(X[:1], Z[None], workers=1)
+    assert list(res.reason) == ["collision"]
+    assert set(res.counts()) <= set(tracking.REASONS)

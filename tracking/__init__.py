@@ -7,23 +7,40 @@
     rec = tracker.rollout_batch(X0[:20], Z[:20], record=True)       # with time series
     tracking.log_rollouts("rollouts.rrd", system, rec)  # or results without series + ids=...
 
-Reasons: ok, missed, diverged, nan, invalid-reference, invalid-initial-state (``REASONS``).
+Reasons: ok, missed, diverged, nan, collision, invalid-reference, invalid-initial-state
+(``REASONS``).
 ``rollout_batch(system, X0, Z, workers=2, **tracker_options)`` is the one-call form.
 ``random_reference`` / ``integrate_reference`` make planning-model-feasible references.
+``validate_system(system)``: the physics checks of ``trajmoe validate-system``.
+The gymnasium environment (the ``rl`` extra): ``SystemEnv(system, region)``, its ``TaskSpec``,
+``region_states``, ``register_envs``. A dm_control environment: ``tracking.dmc.environment``.
 """
 
 from tracking.reference import integrate_reference, random_reference
 from tracking.rollout import REASONS, RolloutResults, Tracker, default_weights, rollout_batch
 
+# imported when first used: rerun, MuJoCo's physics checks, gymnasium
+_LAZY = {
+    "log_rollouts": "tracking.rerun_log",
+    "validate_system": "tracking.physics_check",
+    "SystemEnv": "tracking.gym_env",
+    "TaskSpec": "tracking.gym_env",
+    "region_states": "tracking.gym_env",
+    "register_envs": "tracking.gym_env",
+}
+
 __all__ = [
-    "REASONS", "RolloutResults", "Tracker", "default_weights", "integrate_reference",
-    "log_rollouts", "random_reference", "rollout_batch",
+    "REASONS", "RolloutResults", "SystemEnv", "TaskSpec", "Tracker", "default_weights",
+    "integrate_reference", "log_rollouts", "random_reference", "region_states", "register_envs",
+    "rollout_batch", "validate_system",
 ]
 
 
 def __getattr__(name):
-    if name == "log_rollouts":  # rerun is imported only when logging
-        from tracking.rerun_log import log_rollouts
+    if name not in _LAZY:
+        raise AttributeError(f"module 'tracking' has no attribute {name!r}")
+    import importlib
 
-        return log_rollouts
-    raise AttributeError(f"module 'tracking' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_LAZY[name]), name)
+    globals()[name] = value
+    return value

@@ -20,10 +20,13 @@
 ``info`` carries the OCP ``state``, the ``distance`` ‖s‖ and, at an episode's end,
 ``is_success`` by the System's own criterion ``system.succeeded`` on the final state.
 
-Registration: ``register_envs()`` registers ``rl_task.env_id`` for every system with an RL task.
-gymnasium ≥ 1.0 no longer loads the ``gymnasium.envs`` entry-point group on import (0.2x did,
-through ``load_plugin_envs``), so ``gymnasium.make("tracking.gym_env:trajmoe/Vehicle-v0")``
-(module prefix: imports this module, which registers) is the form that works everywhere.
+Registration: ``register_envs()`` registers ``trajmoe/<Name>-v0`` (``default_env_id``) for every
+installed system without building any: a system (its MJCF compiled) is built when an env is
+made. ``register_envs(build=True)`` also builds them all and registers an ``rl_task.env_id``
+that names another id. Importing this module calls ``register_envs()``: gymnasium ≥ 1.0 no
+longer loads the ``gymnasium.envs`` entry-point group on import (0.2x did, through
+``load_plugin_envs``), so ``gymnasium.make("tracking.gym_env:trajmoe/Vehicle-v0")`` (module
+prefix: imports this module, which registers) is the form that works everywhere.
 """
 
 from __future__ import annotations
@@ -36,8 +39,13 @@ import numpy as np
 
 from optimal_control.system import RLTask, System, wrap_angle
 
+__all__ = ["SystemEnv", "TaskSpec", "as_system", "default_env_id", "region_bounds",
+           "region_names", "region_states", "register_envs"]
 
-def _system(system: System | str) -> System:
+
+def as_system(system: System | str) -> System:
+    """``system`` itself, or the system a registry name (or ``path/to/file.py[:factory]``)
+    names, built once per process."""
     if isinstance(system, System):
         return system
     from optimal_control.registry import get_system
@@ -50,18 +58,23 @@ def _rl_task(system: System) -> RLTask:
     if system.rl_task is not None:
         return system.rl_task
     return RLTask((0.1,) * system.nx, (0.1,) * system.nu,
-                  env_id=f"trajmoe/{system.name.capitalize()}-v0")
+                  env_id=default_env_id(system.name))
+
+
+def default_env_id(name: str) -> str:
+    """The gymnasium id of a system's env unless its RL task names another."""
+    return f"trajmoe/{name.capitalize()}-v0"
 
 
 def region_names(system: System | str) -> list[str]:
-    return [*_rl_task(_system(system)).regions, "full"]
+    return [*_rl_task(as_system(system)).regions, "full"]
 
 
 def region_bounds(system: System | str, region: str = "full") -> tuple[np.ndarray, np.ndarray]:
     """(lower, upper) of a named region of initial states."""
     from optimal_control.errors import TrajmoeError
 
-    s = _system(system)
+    s = as_system(system)
     if region == "full":
         return np.asarray(s.sampling.lower, float), np.asarray(s.sampling.upper, float)
     known = _rl_task(s).regions
@@ -77,7 +90,7 @@ def region_bounds(system: System | str, region: str = "full") -> tuple[np.ndarra
 def region_states(system: System | str, region: str, n: int, seed: int = 0) -> np.ndarray:
     """The seeded evaluation states of a region: for "full" the System's validation states
     (``system.parameters("validation", n, seed)``, the MoE's), else n seeded uniform states."""
-    s = _system(system)
+    s = as_system(system)
     if region == "full":
         return s.parameters("validation", n, seed=seed)
     lo, hi = region_bounds(s, region)
@@ -174,7 +187,7 @@ class SystemEnv(gym.Env):
                  low=None, high=None, control_dt: float | None = None,
                  max_steps: int | None = None, Q=None, R=None, goal_radius: float | None = None,
                  shaping_radius: float = 1.0):
-        self.system = _system(system)
+        self.system = as_system(system)
         self.task = TaskSpec.make(self.system, control_dt=control_dt, max_steps=max_steps, Q=Q,
                                   R=R, goal_radius=goal_radius, shaping_radius=shaping_radius)
         lo, hi = region_bounds(self.system, region) if low is None else (None, None)
@@ -252,9 +265,11 @@ class SystemEnv(gym.Env):
         return self.task.observe(x), reward, terminated, truncated, info
 
 
-def register_envs() -> None:
-    """Register the ``rl_task.env_id`` (e.g. ``trajmoe/Vehicle-v0``) of every installed system
-    that has an RL task (idempotent; builds the systems, so only RL code imports this module).
+def register_envs(*, build: bool = False) -> None:
+    """Register ``default_env_id(name)`` (e.g. ``trajmoe/Vehicle-v0``) of every installed system
+    with gymnasium, without building any (each is built when its env is made); idempotent.
+    ``build``: also build every system and register the ``rl_task.env_id`` of those whose RL
+    task names another id.
 
     The function the ``gymnasium.envs`` entry point names (loaded by gymnasium < 1.0 on import);
     importing this module also calls it, so ``gym.make("tracking.gym_env:trajmoe/Vehicle-v0")``
@@ -264,13 +279,16 @@ def register_envs() -> None:
 
     from optimal_control.registry import default_registry
 
-    for entry in default_registry().entries():
-        if entry.healthy and entry.system.rl_task is not None:
-            env_id = entry.system.rl_task.env_id
-            if env_id not in registry:
-                # entry point as a string so the registry stays picklable for SubprocVecEnv
-                gym.register(id=env_id, entry_point="tracking.gym_env:SystemEnv",
-                             kwargs={"system": entry.name})
+    installed = default_registry()
+    ids = [(default_env_id(name), name) for name in installed.names()]
+    if build:
+        ids += [(entry.system.rl_task.env_id, entry.name) for entry in installed.entries()
+                if entry.healthy and entry.system.rl_task is not None]
+    for env_id, name in ids:
+        if env_id not in registry:
+            # entry point as a string so the registry stays picklable for SubprocVecEnv
+            gym.register(id=env_id, entry_point="tracking.gym_env:SystemEnv",
+                         kwargs={"system": name})
 
 
 register_envs()

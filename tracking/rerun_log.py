@@ -30,6 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from optimal_control.files import atomic_path
 from optimal_control.system import System
 from tracking.rollout import RolloutResults
 
@@ -256,23 +257,18 @@ def log_rollouts(path: str | os.PathLike, system: System, results: RolloutResult
         raise ValueError("rollout labels must be unique")
 
     path = os.fspath(path)
-    tmp = f"{path}.tmp-{os.getpid()}"
     rec = rr.RecordingStream(application_id,
                              recording_id=recording_id or f"trajmoe-{os.path.basename(path)}")
     tracked = tracked_body(model)
     poses = [_rollout_poses(system, model, sel, i) for i in range(len(sel))]
     eyes = cameras(model, tracked, [p[2][:, tracked] for p in poses[:MAX_PATHS_IN_VIEW] if p])
-    rec.save(tmp, default_blueprint=blueprint(system, labels, eyes))
-    try:
-        _log_all(rec, system, model, sel, labels, poses, tracked)
-        rec.flush()
-        rec.disconnect()
-    except BaseException:
-        rec.disconnect()
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        rec.save(tmp, default_blueprint=blueprint(system, labels, eyes))
+        try:
+            _log_all(rec, system, model, sel, labels, poses, tracked)
+            rec.flush()
+        finally:
+            rec.disconnect()
     return path
 
 

@@ -22,7 +22,8 @@ other rollouts of the batch.
 
 Reasons: ``ok`` (success), ``missed`` (finished, final state outside the tolerance),
 ``diverged`` (a MuJoCo warning, or the tracking error beyond ``divergence_limit``), ``nan``
-(non-finite state), ``invalid-reference`` (NaN/inf, tf <= 0 or absurd entries in Z: not run),
+(non-finite state), ``collision`` (a system with ``obstacle_geoms`` touched one: stopped at
+that physics step), ``invalid-reference`` (NaN/inf, tf <= 0 or absurd entries in Z: not run),
 ``invalid-initial-state`` (non-finite x0, or entries beyond 1e6: not run).
 """
 
@@ -44,7 +45,8 @@ from tracking.reference import (
     sample_reference,
 )
 
-REASONS = ("ok", "missed", "diverged", "nan", "invalid-reference", "invalid-initial-state")
+REASONS = ("ok", "missed", "diverged", "nan", "collision", "invalid-reference",
+           "invalid-initial-state")
 
 
 def default_weights(system: System):

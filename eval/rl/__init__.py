@@ -14,22 +14,23 @@ import os
 import time
 from pathlib import Path
 
-from eval.rl.policy import Policy, evaluate, rollout_policy
-from eval.rl.report import format_rl_table, write_rl_report
+from eval.rl.policy import Policy, evaluate_run, rollout_policy
+from eval.rl.report import format_rl_table, write_rl_page, write_rl_report
 from eval.rl.settings import PPO_HYPERPARAMS, RLConfig, default_config
 from eval.rl.training import (
     TrainResult,
-    _require_rl,
-    _write_json,
     latest_checkpoint,
     read_curve,
+    require_rl,
     train,
+    write_run_json,
 )
 from optimal_control.errors import TrajmoeError
 
-__all__ = ["PPO_HYPERPARAMS", "Policy", "RLConfig", "TrainResult", "evaluate", "format_rl_table",
-           "latest_checkpoint", "moe_region_success", "read_curve", "reproduce_rl",
-           "reproduce_rl_config", "rollout_policy", "train", "write_rl_report"]
+__all__ = ["PPO_HYPERPARAMS", "Policy", "RLConfig", "TrainResult", "evaluate_run",
+           "format_rl_table", "latest_checkpoint", "moe_region_success", "read_curve",
+           "reproduce_rl", "reproduce_rl_config", "require_rl", "rollout_policy", "train",
+           "write_rl_page", "write_rl_report"]
 
 
 def reproduce_rl_config(config: str, out_dir: str | os.PathLike, *,
@@ -64,23 +65,28 @@ def reproduce_rl(out_dir: str | os.PathLike, *, settings: RLConfig | None = None
     from the same states (``moe_region_success``); left empty (null) otherwise. ``quiet`` turns
     the progress bars off. Returns the results dict (also ``rl_results.json``).
     """
-    _require_rl()
+    from eval import provenance
+
+    require_rl()
+    t_start, started = time.perf_counter(), provenance.utc_now()
     settings = settings or default_config()
     regions = settings.regions if regions is None else tuple(regions)
     seed = settings.seed if seed is None else seed
     progress = progress and not quiet
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows, reused = [], []
     for region in regions:
         budget = steps.get(region) if isinstance(steps, dict) else steps
+        if (out / region / "model.zip").is_file():
+            reused.append(f"PPO {region}")
         t0 = time.perf_counter()
         tr = train(region, out=out / region, system=settings.system,
                    steps=settings.budget(region) if budget is None else budget, seed=seed,
                    n_envs=n_envs, vec=vec, progress=progress, threads=threads,
                    hyperparams=hyperparams)
         n = settings.n_eval(region) if eval_n is None else eval_n.get(region)
-        ev = evaluate(out / region, n=n, seed=0)
+        ev = evaluate_run(out / region, n=n, seed=0)
         paper = settings.paper_ppo.get(region)
         rows.append({
             "region": region, "timesteps": tr.timesteps,
@@ -103,7 +109,11 @@ def reproduce_rl(out_dir: str | os.PathLike, *, settings: RLConfig | None = None
             eval_n={r: (settings.n_eval(r) if eval_n is None else eval_n.get(r))
                     for r in regions})
         results["moe_model"] = str(moe_dir)
-    return write_rl_report(out, results, moe_success=moe_success, echo=echo)
+    results = write_rl_report(out, results, moe_success=moe_success, echo=echo)
+    record = provenance.run_record(started=started, wall_s=time.perf_counter() - t_start,
+                                   reused=reused)
+    write_rl_page(out, results, record)
+    return results
 
 
 def moe_region_success(model_dir: str | os.PathLike, out_dir: str | os.PathLike, *,
@@ -157,5 +167,5 @@ def moe_region_success(model_dir: str | os.PathLike, out_dir: str | os.PathLike,
         except (OSError, ValueError):
             old = None
     if old != json.loads(json.dumps(summary)):
-        _write_json(summary_path, summary)
+        write_run_json(summary_path, summary)
     return {r: (v["success"], v["n"]) for r, v in summary["regions"].items()}

@@ -10,20 +10,22 @@ from pathlib import Path
 import numpy as np
 
 from eval.rl.training import (
-    _corruption_is_an_error,
-    _read_json,
-    _require_rl,
-    _write_json,
+    corruption_is_an_error,
     latest_checkpoint,
+    read_run_json,
+    require_rl,
+    write_run_json,
 )
 from optimal_control.errors import TrajmoeError
+
+__all__ = ["Policy", "evaluate_run", "rollout_policy"]
 
 
 class Policy:
     """A trained run as a deterministic batched policy: OCP-state observations -> controls."""
 
     def __init__(self, run_dir: str | os.PathLike):
-        _require_rl()
+        require_rl()
         from stable_baselines3 import PPO
         from stable_baselines3.common.vec_env import VecNormalize
 
@@ -32,7 +34,7 @@ class Policy:
         if not cfg_path.exists():
             raise TrajmoeError(f"{run} is not a PPO run directory (no config.json); train one "
                                "with `trajmoe ppo train`")
-        self.config = _read_json(cfg_path)
+        self.config = read_run_json(cfg_path)
         if (run / "model.zip").exists() and (run / "vecnormalize.pkl").exists():
             zip_path, pkl_path = run / "model.zip", run / "vecnormalize.pkl"
             self.timesteps = int(self.config.get("timesteps", 0))
@@ -43,7 +45,7 @@ class Policy:
             self.timesteps, zip_path, pkl_path = ck
         import pickle
 
-        with _corruption_is_an_error(zip_path):
+        with corruption_is_an_error(zip_path):
             self.model = PPO.load(zip_path, device="cpu")
             with open(pkl_path, "rb") as fh:
                 vn = pickle.load(fh)     # a VecNormalize without its venv: only the statistics
@@ -59,28 +61,30 @@ class Policy:
         return lower + (a + 1.0) * 0.5 * (upper - lower)
 
 
-
 def rollout_policy(policy, X0: np.ndarray, *, system, nthread: int = 1, task=None):
-    """Episodes of the system's gym task from each x0 (n, nx), batched: ``evaluate`` of the
-    policy in a Tracker of the system (``Tracker.rollout_policy``, the shared loop).
+    """Episodes of the system's gym task from each x0 (n, nx), batched: the policy through
+    ``eval.evaluation.evaluate`` in a Tracker of the system (``Tracker.rollout_policy``, the
+    shared loop).
 
     ``policy(obs (n, d), u_lower, u_upper) -> controls (n, nu)``; returns RolloutResults with
     ``returns`` and ``reached``. ``system``: a System or a registered name.
     """
     from eval.evaluation import evaluate
     from tracking import Tracker
-    from tracking.gym_env import TaskSpec, _system
+    from tracking.gym_env import TaskSpec, as_system
 
-    sysm = _system(system)
+    sysm = as_system(system)
     task = task or TaskSpec.make(sysm)
     X0 = np.atleast_2d(np.asarray(X0, float))
     return evaluate(policy, X0, Tracker(sysm), task=task, workers=nthread).rollouts
 
 
-def evaluate(run_dir: str | os.PathLike, *, n: int | None = None, seed: int = 0,
-             nthread: int = 1, states: np.ndarray | None = None, write: bool = True) -> dict:
-    """Success of a trained run on its region's evaluation states (the RL config's ``eval_n``;
-    ``tracking.gym_env.region_states``: the MoE's validation states on the full box)."""
+def evaluate_run(run_dir: str | os.PathLike, *, n: int | None = None, seed: int = 0,
+                 nthread: int = 1, states: np.ndarray | None = None, write: bool = True) -> dict:
+    """Success of a trained PPO run (its directory) on its region's evaluation states (the RL
+    config's ``eval_n``; ``tracking.gym_env.region_states``: the MoE's validation states on the
+    full box); the report dict, also written to ``evaluation.json`` unless ``write`` is false.
+    (``eval.evaluation.evaluate`` is the general evaluation of any source.)"""
     from eval.rl.settings import default_config
     from tracking.gym_env import region_states
 
@@ -108,7 +112,7 @@ def evaluate(run_dir: str | os.PathLike, *, n: int | None = None, seed: int = 0,
                       else None),
     }
     if write:
-        _write_json(Path(run_dir) / "evaluation.json", report)
+        write_run_json(Path(run_dir) / "evaluation.json", report)
     return report
 
 

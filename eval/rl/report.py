@@ -1,5 +1,6 @@
 """The RL experiment's report: ``rl_results.json``, Fig. 4 (learning curves) and Fig. 5
-(success per region, PPO beside the MoE and the paper), and the terminal table."""
+(success per region, PPO beside the MoE and the paper), the terminal table, and ``rl.md`` (what
+made the run, the table and the figures; ``trajmoe publish`` copies it)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.rl.training import _write_json, read_curve
+from eval.rl.training import read_curve, write_run_json
 
 
 def write_rl_report(out_dir: str | os.PathLike, results: dict | None = None, *,
@@ -23,15 +24,50 @@ def write_rl_report(out_dir: str | os.PathLike, results: dict | None = None, *,
         if moe_success and row["region"] in moe_success:
             k, n = moe_success[row["region"]]
             row["moe_success"], row["moe_n"] = int(k), int(n)
-    _write_json(out / "rl_results.json", results)
+    write_run_json(out / "rl_results.json", results)
 
     curves = {row["region"]: read_curve(out / row["region"]) for row in results["regions"]}
-    _write_json(out / "fig4_learning_curve.json", curves)
-    _write_json(out / "fig5_success.json", results["regions"])
+    write_run_json(out / "fig4_learning_curve.json", curves)
+    write_run_json(out / "fig5_success.json", results["regions"])
     _plot_curves(curves, out / "fig4_learning_curve.png", results["system"])
     _plot_success(results["regions"], out / "fig5_success.png", results["system"])
     echo(format_rl_table(results["regions"]))
     return results
+
+
+def write_rl_page(out_dir: str | os.PathLike, results: dict, record: dict) -> Path:
+    """``rl.md`` (what made the run, the table per region, the figures) and ``stages.json``
+    (each region's training time and the run record, which names ``rl.md``)."""
+    from eval.provenance import header_lines
+    from eval.report import write_stages
+    from optimal_control.files import atomic_write_text
+
+    out, rows = Path(out_dir), results["regions"]
+
+    def frac(k, n):
+        return "—" if k is None else f"{k}/{n}"
+
+    lines = [f"# PPO on the {results['system']}: success by initial-state region (paper §IV)",
+             "", *header_lines(record), "",
+             "| region | PPO steps | PPO success | paper PPO | MoE success | paper MoE | "
+             "PPO training (s) |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['region']} | {r['timesteps']:,} | {frac(r['ppo_success'], r['n'])} | "
+            f"{frac(*(r.get('paper_ppo') or (None, None)))} | "
+            f"{frac(r.get('moe_success'), r.get('moe_n'))} | "
+            f"{frac(*(r.get('paper_moe') or (None, None)))} | {r['train_wall_time']:.0f} |")
+    if results.get("moe_model"):
+        lines += ["", f"MoE: `{results['moe_model']}`, tracked from the same states."]
+    lines += ["", "## Figures", "", "Learning curves (paper Fig. 4):", "",
+              "![fig4_learning_curve](fig4_learning_curve.png)", "",
+              "Success by region (paper Fig. 5):", "", "![fig5_success](fig5_success.png)"]
+    page = out / "rl.md"
+    atomic_write_text(page, "\n".join(lines) + "\n")
+    stages = [{"stage": f"ppo {r['region']}", "wall_s": round(r["this_call_wall_time"], 1),
+               "trained_wall_s": round(r["train_wall_time"], 1)} for r in rows]
+    write_stages(stages, record["wall_s"], out, run={**record, "report": page.name})
+    return page
 
 
 def format_rl_table(rows: list[dict]) -> str:

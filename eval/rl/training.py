@@ -7,7 +7,7 @@ A run directory holds::
     checkpoints/vecnorm_<steps>.pkl the VecNormalize statistics at the same step
     curve.jsonl                     one line per rollout: timesteps, episodes, mean return, success
     model.zip, vecnormalize.pkl     the final policy (written when the budget is reached)
-    evaluation.json                 written by ``eval.rl.policy.evaluate``
+    evaluation.json                 written by ``eval.rl.policy.evaluate_run``
 
 Requires the ``rl`` extra (stable-baselines3, gymnasium).
 """
@@ -26,9 +26,18 @@ import numpy as np
 
 from eval.rl.settings import PPO_HYPERPARAMS, default_config
 from optimal_control.errors import TrajmoeError
+from optimal_control.files import atomic_path, atomic_write_json, package_versions
+
+__all__ = ["RL_PACKAGES", "TrainResult", "corruption_is_an_error", "latest_checkpoint",
+           "make_vec_env", "read_curve", "read_run_json", "require_rl", "train",
+           "write_run_json"]
+
+# what a run's config.json records under "versions", beside Python
+RL_PACKAGES = ("stable-baselines3", "gymnasium", "torch")
 
 
-def _require_rl():
+def require_rl() -> None:
+    """A clear TrajmoeError when the ``rl`` extra (gymnasium, stable-baselines3) is missing."""
     try:
         import gymnasium  # noqa: F401
         import stable_baselines3  # noqa: F401
@@ -79,15 +88,6 @@ class TrainResult:
     config: dict = field(default_factory=dict)
 
 
-def _versions() -> dict:
-    import gymnasium
-    import stable_baselines3
-    import torch
-
-    return {"stable_baselines3": stable_baselines3.__version__,
-            "gymnasium": gymnasium.__version__, "torch": torch.__version__}
-
-
 def latest_checkpoint(out: Path) -> tuple[int, Path, Path] | None:
     """(steps, model zip, VecNormalize pkl) of the newest complete checkpoint, or None."""
     ck = Path(out) / "checkpoints"
@@ -107,12 +107,10 @@ def latest_checkpoint(out: Path) -> tuple[int, Path, Path] | None:
 def _atomic_save(model, venv, zip_path: Path, pkl_path: Path) -> None:
     """Model then statistics, each through a temporary name (a kill leaves no torn file; a
     checkpoint counts only once its statistics exist, see ``latest_checkpoint``)."""
-    tmp_zip = zip_path.with_name(zip_path.stem + ".tmp.zip")
-    model.save(tmp_zip)
-    os.replace(tmp_zip, zip_path)
-    tmp_pkl = pkl_path.with_name(pkl_path.name + ".tmp")
-    venv.save(tmp_pkl)
-    os.replace(tmp_pkl, pkl_path)
+    with atomic_path(zip_path) as tmp:
+        model.save(tmp)
+    with atomic_path(pkl_path) as tmp:
+        venv.save(tmp)
 
 
 def _linear(lr: float):
@@ -155,7 +153,7 @@ def _callbacks(out: Path, budget: int, checkpoint_every: int, keep: int, progres
             # the wall time up to this checkpoint survives a kill (a resume continues from it)
             wall = base_wall + time.perf_counter() - self._t0
             cfg.setdefault("checkpoint_wall_time", {})[str(n)] = wall
-            _write_json(out / "config.json", {**cfg, "timesteps": int(n), "wall_time": wall})
+            write_run_json(out / "config.json", {**cfg, "timesteps": int(n), "wall_time": wall})
             done = sorted(int(m.group(1)) for p in ck.glob("ppo_*.zip")
                           if (m := re.fullmatch(r"ppo_(\d+)\.zip", p.name)))
             for old in done[:-keep]:
@@ -207,7 +205,8 @@ def _truncate_curve(out: Path, steps: int) -> None:
     path.write_text("".join(r + "\n" for r in rows), encoding="utf-8")
 
 
-def _read_json(path: Path) -> dict:
+def read_run_json(path: Path) -> dict:
+    """A run directory's JSON object; a clear TrajmoeError (retrain) when it is corrupted."""
     try:
         doc = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
@@ -220,7 +219,7 @@ def _read_json(path: Path) -> dict:
 
 
 @contextlib.contextmanager
-def _corruption_is_an_error(path: Path):
+def corruption_is_an_error(path: Path):
     """A corrupted checkpoint or model file becomes one clear error, not a traceback."""
     import pickle
     import zipfile
@@ -246,7 +245,7 @@ def train(region: str, *, out: str | os.PathLike, system: str | None = None,
     the budget (bit-identical continuation is not promised: the environments restart their
     episodes). A finished run (final model at or past the budget) returns at once.
     """
-    _require_rl()
+    require_rl()
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger
@@ -274,7 +273,7 @@ def train(region: str, *, out: str | os.PathLike, system: str | None = None,
         raise TrajmoeError(f"{out} exists and is not a PPO run directory; choose an empty or "
                            "new --out")
     if cfg_path.exists():
-        old = _read_json(cfg_path)
+        old = read_run_json(cfg_path)
         if {k: old.get(k) for k in identity} != identity:
             diff = [k for k in identity if old.get(k) != identity[k]]
             raise TrajmoeError(
@@ -286,9 +285,9 @@ def train(region: str, *, out: str | os.PathLike, system: str | None = None,
 
     # a finished run
     final_zip, final_pkl = out / "model.zip", out / "vecnormalize.pkl"
-    cfg = {**identity, "budget": budget, "versions": _versions(), "timesteps": 0}
+    cfg = {**identity, "budget": budget, "versions": package_versions(RL_PACKAGES), "timesteps": 0}
     if cfg_path.exists():
-        cfg = {**_read_json(cfg_path), "budget": budget}
+        cfg = {**read_run_json(cfg_path), "budget": budget}
     if final_zip.exists() and final_pkl.exists() and cfg.get("timesteps", 0) >= budget:
         return TrainResult(out, cfg["timesteps"], budget, 0.0, 0.0, cfg["timesteps"], cfg)
 
@@ -300,7 +299,7 @@ def train(region: str, *, out: str | os.PathLike, system: str | None = None,
     venv = make_vec_env(system, region, hp["n_envs"], seed + (resumed_from or 0), vec)
     if ck is not None:
         resumed_from, zip_path, pkl_path = ck
-        with _corruption_is_an_error(zip_path):
+        with corruption_is_an_error(zip_path):
             venv = VecNormalize.load(str(pkl_path), venv)
             venv.training, venv.norm_reward = True, hp["normalize_reward"]
             model = PPO.load(zip_path, env=venv, device="cpu")
@@ -328,7 +327,7 @@ def train(region: str, *, out: str | os.PathLike, system: str | None = None,
     # no logger of SB3's own: it would make an SB3-<date> folder in the system's temp dir
     model.set_logger(Logger(folder=None, output_formats=[]))
     cfg["timesteps"] = int(model.num_timesteps)
-    _write_json(cfg_path, cfg)
+    write_run_json(cfg_path, cfg)
 
     remaining = budget - model.num_timesteps
     t0 = time.perf_counter()
@@ -344,15 +343,14 @@ def train(region: str, *, out: str | os.PathLike, system: str | None = None,
     _atomic_save(model, venv, final_zip, final_pkl)
     cfg["timesteps"] = int(model.num_timesteps)
     cfg["wall_time"] = float(cfg.get("wall_time", 0.0)) + wall
-    _write_json(cfg_path, cfg)
+    write_run_json(cfg_path, cfg)
     sps = (model.num_timesteps - n0) / max(wall, 1e-9)
     return TrainResult(out, int(model.num_timesteps), budget, wall, sps, resumed_from, cfg)
 
 
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True), encoding="utf-8")
-    os.replace(tmp, path)
+def write_run_json(path: Path, obj) -> None:
+    """``obj`` as a run's or a report's JSON file, atomically."""
+    atomic_write_json(path, obj, newline=False)
 
 
 def read_curve(out: str | os.PathLike) -> list[dict]:
