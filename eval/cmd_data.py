@@ -39,6 +39,9 @@ def register(sub) -> None:
                    help="share of samples solved from every cold start (default: all when "
                    "n <= the system's cold_samples, 10000 unless it says, else a seeded subset "
                    "of that many); the rest start warm from the nearest of them")
+    g.add_argument("--fill-neighbours", type=int, default=8, metavar="K",
+                   help="nearest solved samples each sample outside the cold subset is first "
+                   "solved warm from (default 8)")
     g.add_argument("--per-class", type=int, default=None, metavar="M",
                    help="in the fill and the sweeps, re-solve from at most M neighbours of each "
                    "expert class, nearest first (0: all; default: the system's per_class, or 2, "
@@ -73,16 +76,24 @@ def register(sub) -> None:
     info.set_defaults(func=cmd_info)
 
 
+def generator_settings(args):
+    """The GeneratorSettings of ``trajmoe generate``'s search flags."""
+    from optimal_control.generate import GeneratorSettings
+
+    return GeneratorSettings(
+        neighbours=args.neighbours, max_sweeps=args.max_sweeps,
+        cold_fraction=args.cold_fraction, fill_neighbours=args.fill_neighbours,
+        per_class=args.per_class, fill=args.fill, recheck=args.recheck, smooth=args.smooth,
+        jit=not args.no_codegen)
+
+
 def cmd_generate(args) -> int:
     from optimal_control.generate import generate
 
     ds = generate(
         args.system, args.out, split=args.split, n=args.n, seed=args.seed,
         workers=args.workers, backend=args.backend, address=args.address,
-        neighbours=args.neighbours, max_sweeps=args.max_sweeps,
-        cold_fraction=args.cold_fraction, per_class=args.per_class, fill=args.fill,
-        recheck=args.recheck, smooth=args.smooth, jit=not args.no_codegen,
-        progress=not args.quiet,
+        settings=generator_settings(args), progress=not args.quiet,
     )
     print(format_info(ds.info()))
     return 0
@@ -155,6 +166,9 @@ def format_info(i: dict) -> str:
         lines.append(f"  solves     {i['cold_solves']} cold, {i['warm_solves']} warm{limit}")
     if i.get("nan_warnings"):
         lines.append(f"  NaN        {i['nan_warnings']} CasADi 'NaN detected' warnings of failed "
+                     "evaluations (counted, not printed)")
+    if i.get("inf_warnings"):
+        lines.append(f"  Inf        {i['inf_warnings']} CasADi 'Inf detected' warnings of failed "
                      "evaluations (counted, not printed)")
     if "audit" in i:
         a = i["audit"]

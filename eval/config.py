@@ -6,7 +6,9 @@ Layout (every table optional except ``system`` and ``[[models]]``)::
     seed = 0                     # datasets, models, .rrd sampling
     workers = 2                  # processes / simulation threads
     [data]      train_n, validation_n               (default: the system's sizes)
-                validation_cold_fraction            (share solved from every cold start)
+                train_cold_fraction, validation_cold_fraction (share solved from every cold
+                start), neighbours, max_sweeps, fill_neighbours, per_class, fill, recheck,
+                smooth (the search, both datasets; default: the system's)
     [tracking]  the fields of the system's TrackingSettings (control_rate, settle_time, ...)
     [rerun]     successes_logged, failures_logged   (per model)
     [report]    name (file stem of the table), title
@@ -31,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from optimal_control.errors import TrajmoeError
+from optimal_control.generate import GeneratorSettings
 
 KINDS = ("snn", "moe")
 #: Keys of a [[models]] row that are the experiment's, not the estimator's.
@@ -42,19 +45,57 @@ AUTHORS_CODE_KEYS = ("success_rate",)
 
 @dataclass(frozen=True)
 class DataSettings:
-    """[data]: the experiment's datasets (made by ``trajmoe generate``'s machinery).
+    """[data]: the experiment's datasets (made by ``trajmoe generate``'s machinery): their sizes,
+    and how each sample's global optimum is searched for (the keys after the cold fractions
+    apply to both datasets; unset: the system's own, its ``Sampling``).
 
     Args:
         train_n: Training samples; default the system's (``Sampling.train_n``, or its grid).
         validation_n: Validation states; default the system's (``Sampling.validation_n``).
-        validation_cold_fraction: Share of the validation states solved from every cold start,
-            the rest filled warm from them and swept (``trajmoe generate --cold-fraction``);
-            default all when n is at most the system's ``cold_samples``.
+        train_cold_fraction: Share of the training samples solved from every cold start, the
+            rest filled warm from them and swept (``trajmoe generate --cold-fraction``);
+            default all when n is at most the system's ``cold_samples``, else a seeded subset
+            of that many.
+        validation_cold_fraction: The same for the validation states.
+        neighbours: Neighbours each sample is re-solved from in a sweep (``--neighbours``).
+        max_sweeps: Cap of each run of sweeps (``--max-sweeps``); default the system's.
+        fill_neighbours: Nearest solved samples each sample outside the cold subset is first
+            solved warm from (``--fill-neighbours``).
+        per_class: In the fill and the sweeps, at most this many neighbours of each expert
+            class, nearest first; 0: all (``--per-class``). Default the system's, or 2, when a
+            cold subset is used, else 0.
+        fill: ``"nearest"`` or ``"waves"``: how the samples outside the cold subset get their
+            first solution (``--fill``); default the system's.
+        recheck: Rugged expert classes, whose samples get those classes' cold starts once the
+            sweeps stop (``--recheck``); default the system's, ``[]`` none.
+        smooth: Expert classes whose samples the sweeps re-solve only from neighbours of other
+            classes (``--smooth``); default the system's, ``[]`` none.
     """
 
     train_n: int | None = None
     validation_n: int | None = None
+    train_cold_fraction: float | None = None
     validation_cold_fraction: float | None = None
+    neighbours: int = GeneratorSettings.neighbours
+    max_sweeps: int | None = None
+    fill_neighbours: int = GeneratorSettings.fill_neighbours
+    per_class: int | None = None
+    fill: str | None = None
+    recheck: tuple[int, ...] | None = None
+    smooth: tuple[int, ...] | None = None
+
+    def __post_init__(self):
+        for name in ("recheck", "smooth"):  # TOML arrays are lists
+            if isinstance(getattr(self, name), list):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
+
+    def generator(self, split: str) -> GeneratorSettings:
+        """The generator settings of the ``split`` ("train" or "validation") dataset."""
+        cold = self.train_cold_fraction if split == "train" else self.validation_cold_fraction
+        return GeneratorSettings(
+            neighbours=self.neighbours, max_sweeps=self.max_sweeps, cold_fraction=cold,
+            fill_neighbours=self.fill_neighbours, per_class=self.per_class, fill=self.fill,
+            recheck=self.recheck, smooth=self.smooth)
 
 
 @dataclass(frozen=True)
@@ -285,10 +326,24 @@ def parse(raw: dict, source: str) -> ExperimentConfig:
     return ExperimentConfig(
         system=raw["system"], models=tuple(models),
         seed=_integer(raw, "seed", 0, source, 0), workers=_integer(raw, "workers", 2, source, 1),
-        data=_section(DataSettings, raw, "data", source), tracking=dict(tracking),
+        data=_data_section(raw, source), tracking=dict(tracking),
         rerun=_section(RerunSettings, raw, "rerun", source),
         report=_section(ReportSettings, raw, "report", source),
         rl=_rl_section(raw, source), source=source)
+
+
+def _data_section(raw: dict, source: str) -> DataSettings:
+    """[data], checked by the generator's own checks before anything runs."""
+    data = _section(DataSettings, raw, "data", source)
+    shared = dataclasses.replace(data, train_cold_fraction=None, validation_cold_fraction=None)
+    for where, settings, split in (("", shared, "train"),
+                                   ("train_cold_fraction: ", data, "train"),
+                                   ("validation_cold_fraction: ", data, "validation")):
+        try:
+            settings.generator(split)
+        except TrajmoeError as exc:
+            raise TrajmoeError(f"{source}: [data] {where}{exc}") from None
+    return data
 
 
 def _rl_section(raw: dict, source: str) -> RLSettings | None:

@@ -267,12 +267,12 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     with clock("training set", f"{system.name}: datasets in {out / 'data'}") as row:
         train = generate(cfg.system, str(out / "data" / "train"), split="train",
                          n=cfg.data.train_n, seed=cfg.seed, workers=cfg.workers,
-                         progress=not quiet)
+                         settings=cfg.data.generator("train"), progress=not quiet)
         row["generated_wall_s"] = train.manifest.get("wall_time_s")
     with clock("validation set") as row:
         val = generate(cfg.system, str(out / "data" / "validation"), split="validation",
                        n=cfg.data.validation_n, seed=cfg.seed, workers=cfg.workers,
-                       cold_fraction=cfg.data.validation_cold_fraction, progress=not quiet)
+                       settings=cfg.data.generator("validation"), progress=not quiet)
         row["generated_wall_s"] = val.manifest.get("wall_time_s")
     conv = val.converged
 

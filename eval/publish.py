@@ -16,11 +16,15 @@ from optimal_control.errors import TrajmoeError
 from optimal_control.files import atomic_write_bytes
 
 FIGURE_LINK = re.compile(r"!\[([^\]]*)\]\(([^)\s]+\.png)\)")
+#: A page's hand-written analysis (citing the report's figures) follows this line, and
+#: ``publish`` keeps it when it rewrites the report above it.
+ANALYSIS_MARKER = "<!-- analysis: written by hand below this line, kept by `trajmoe publish` -->"
 
 
 def publish(run_dir: Path, to: Path, name: str | None = None) -> Path:
     """Copy the report of the experiment run in ``run_dir`` to ``<to>/<name>.md`` (default name:
-    the run directory's) with its figures and data files under ``<to>/<name>/``."""
+    the run directory's) with its figures and data files under ``<to>/<name>/``; what the page
+    held after ``ANALYSIS_MARKER`` stays at its end."""
     run_dir, to = Path(run_dir), Path(to)
     stages = run_dir / "stages.json"
     record = json.loads(stages.read_text(encoding="utf-8")).get("run") \
@@ -58,5 +62,8 @@ def publish(run_dir: Path, to: Path, name: str | None = None) -> Path:
         if old.name not in kept:
             old.unlink()
     page = to / f"{name}.md"
+    if page.is_file() and ANALYSIS_MARKER in (old_text := page.read_text(encoding="utf-8")):
+        page_text = page_text.rstrip("\n") + "\n\n" + ANALYSIS_MARKER \
+            + old_text.split(ANALYSIS_MARKER, 1)[1]
     atomic_write_bytes(str(page), page_text.encode("utf-8"))
     return page

@@ -8,7 +8,8 @@ What a script uses:
 - the registry: ``get_system(name or "path/to/file.py:factory")``, ``Registry``,
   ``check_system``;
 - one OCP: ``Transcription(system).solve_cold(x0, goal, guess)`` -> ``SolveResult``;
-- datasets: ``generate_dataset(system, out, split=..., n=...)`` (``trajmoe generate``; the module
+- datasets: ``generate_dataset(system, out, split=..., n=..., settings=GeneratorSettings(...))``
+  (``trajmoe generate``; the module
   ``optimal_control.generate`` keeps that name), ``load_dataset(out)`` -> ``Dataset``;
 - errors: ``TrajmoeError`` and its kinds.
 
@@ -17,6 +18,7 @@ Writing files atomically (``atomic_write_json``, ...) is in ``optimal_control.fi
 
 from optimal_control.dataset import Dataset, DatasetError, load_dataset
 from optimal_control.errors import PluginError, SystemDefinitionError, SystemNotFound, TrajmoeError
+from optimal_control.generate import GeneratorSettings
 from optimal_control.generate import generate as generate_dataset
 from optimal_control.ocp import SolveResult, Transcription
 from optimal_control.registry import Registry, check_system, get_system
@@ -35,7 +37,8 @@ from optimal_control.system import (
 )
 
 __all__ = [
-    "OCP", "Dataset", "DatasetError", "Goal", "MujocoMap", "PluginError", "RLTask", "Registry",
+    "OCP", "Dataset", "DatasetError", "GeneratorSettings", "Goal", "MujocoMap", "PluginError",
+    "RLTask", "Registry",
     "ReportFigures", "Sampling", "SolveResult", "System", "SystemDefinitionError",
     "SystemNotFound", "TrackingSettings", "TrajmoeError", "Transcription", "Validation",
     "check_system", "generate_dataset", "get_system", "joint_state_map", "load_dataset",

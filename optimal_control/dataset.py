@@ -340,6 +340,8 @@ def summarize(ds: Dataset) -> dict:
         "cold_solves": m.get("counts", {}).get("cold_solves"),
         "warm_solves": m.get("counts", {}).get("warm_solves"),
         "nan_warnings": m.get("counts", {}).get("nan_warnings"),
+        # None in manifests made before Inf warnings were counted
+        "inf_warnings": m.get("counts", {}).get("inf_warnings"),
         "per_class": m.get("generator", {}).get("per_class"),
         "samples_with_one_best_start": int(_n_single_best(
             ds.meta["start_cost"][conv & tried], ds.meta["cost"][conv & tried])),

@@ -5,17 +5,23 @@ being generated: a rerun must ask for the same thing) and one sub-directory per 
 starts, then sweeps) with one atomically written shard per task, plus ``phase-XX.json`` once a
 phase is complete. A rerun after a kill skips every finished shard and phase. The final shards
 and ``manifest.json`` (written last, the commit point) replace the work directory.
+
+How the optimum is searched for is one object, ``GeneratorSettings``: ``generate``'s
+``settings``, built alike from ``trajmoe generate``'s flags and an experiment's ``[data]``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import numbers
 import os
 import platform
 import shutil
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,9 +42,132 @@ STATE_KEYS = ("z", "lam_x", "lam_g", "cost", "goal", "start", "converged", "sour
 DATASET_PACKAGES = ("trajmoe", "casadi", "mujoco", "numpy", "scipy", "pyarrow", "scikit-learn")
 
 
-def default_shard_size(n: int) -> int:
-    """Rows per shard: a function of n only (never of the worker count)."""
-    return int(min(500, max(16, math.ceil(n / 24))))
+def default_shard_size(n: int, workers: int = 1) -> int:
+    """Rows per shard: about n / 24, between 16 and 500, and at most n / ``workers`` (at least
+    1) so that a small set still gives every worker a shard. ``generate`` uses it for a new
+    directory only: a rerun or a resume keeps the size the directory recorded, and no sample's
+    data depends on it (each phase reads only the previous one)."""
+    size = int(min(500, max(16, math.ceil(n / 24))))
+    return max(1, min(size, math.ceil(n / max(1, workers))))
+
+
+@dataclass(frozen=True)
+class GeneratorSettings:
+    """How ``generate`` searches every sample's global optimum (``trajmoe generate``'s search
+    flags, an experiment's ``[data]`` table). None: the system's own value
+    (``system.sampling``), resolved for a set of n samples by ``resolved``. The checks that
+    need no system run when the settings are made.
+
+    Args:
+        neighbours: Neighbours each sample is re-solved from in a sweep (``--neighbours``).
+        max_sweeps: Cap of each run of sweeps (``--max-sweeps``); default the system's
+            ``Sampling.max_sweeps``.
+        cold_fraction: Share of the samples solved from every cold start, in (0, 1]
+            (``--cold-fraction``); the rest are filled warm from them, then everything is
+            swept. Default all when n is at most the system's ``Sampling.cold_samples``, else a
+            seeded subset of that many.
+        fill_neighbours: Nearest solved samples each sample outside the cold subset is first
+            solved warm from (``--fill-neighbours``; all cold starts when none converges).
+        per_class: In the fill and the sweeps, at most this many candidate neighbours of each
+            expert class, nearest first; 0: all (``--per-class``). Default the system's
+            ``Sampling.per_class``, or 2, when a cold subset is used, else 0.
+        fill: ``"nearest"`` (from the cold-solved samples) or ``"waves"`` (outward from them,
+            each wave from the samples solved before it) (``--fill``); default the system's.
+        recheck: Rugged expert classes: once the sweeps stop, their samples get those classes'
+            cold starts and the sweeps go on (``--recheck``); default the system's, ``()``
+            none.
+        smooth: Expert classes whose samples the sweeps re-solve only from neighbours of other
+            classes (``--smooth``); default the system's, ``()`` none.
+        shard_size: Rows per shard (one task each); default ``default_shard_size(n, workers)``,
+            and a rerun keeps the size its directory recorded. No sample's data depends on it.
+        jit: Compile the NLP with gcc (``--no-codegen``: False); recorded with the dataset.
+    """
+
+    neighbours: int = 8
+    max_sweeps: int | None = None
+    cold_fraction: float | None = None
+    fill_neighbours: int = 8
+    per_class: int | None = None
+    fill: str | None = None
+    recheck: tuple[int, ...] | None = None
+    smooth: tuple[int, ...] | None = None
+    shard_size: int | None = None
+    jit: bool = True
+
+    def __post_init__(self):
+        def integer(name, minimum, optional=True):
+            v = getattr(self, name)
+            if v is None and optional:
+                return
+            if not isinstance(v, numbers.Integral) or isinstance(v, bool) or v < minimum:
+                flag = "" if name == "shard_size" else f" (--{name.replace('_', '-')})"
+                raise TrajmoeError(f"{name}{flag} must be an integer >= {minimum}, got {v!r}")
+            object.__setattr__(self, name, int(v))
+
+        integer("neighbours", 0, optional=False)
+        integer("max_sweeps", 0)
+        integer("fill_neighbours", 1, optional=False)
+        integer("per_class", 0)
+        integer("shard_size", 1)
+        cf = self.cold_fraction
+        if cf is not None:
+            if not isinstance(cf, numbers.Real) or isinstance(cf, bool) or not 0.0 < cf <= 1.0:
+                raise TrajmoeError(f"cold_fraction (--cold-fraction) must be in (0, 1], got "
+                                   f"{cf!r}")
+            object.__setattr__(self, "cold_fraction", float(cf))
+        if self.fill is not None and self.fill not in FILL_MODES:
+            raise TrajmoeError(f"fill (--fill) must be one of {', '.join(FILL_MODES)}, got "
+                               f"{self.fill!r}")
+        for name in ("recheck", "smooth"):
+            classes = getattr(self, name)
+            if classes is None:
+                continue
+            if isinstance(classes, (str, bytes)) or not all(
+                    isinstance(c, numbers.Integral) and not isinstance(c, bool) and c >= 0
+                    for c in _iterable(classes)):
+                raise TrajmoeError(f"{name} (--{name}) must be expert classes (integers >= 0), "
+                                   f"got {classes!r}")
+            object.__setattr__(self, name, tuple(sorted({int(c) for c in classes})))
+        if not isinstance(self.jit, bool):
+            raise TrajmoeError(f"jit must be true or false, got {self.jit!r}")
+        if self.recheck and self.smooth and set(self.recheck) & set(self.smooth):
+            self._overlap(self.recheck, self.smooth)
+
+    @staticmethod
+    def _overlap(recheck, smooth):
+        raise TrajmoeError(f"recheck and smooth (--recheck, --smooth) share classes "
+                           f"{sorted(set(recheck) & set(smooth))}: a class is rugged or smooth")
+
+    def resolved(self, system, n: int) -> GeneratorSettings:
+        """These settings for ``system``'s set of ``n`` samples: every None but ``shard_size``
+        replaced by the system's value (``system.sampling``), the classes checked against the
+        system's."""
+        sampling = system.sampling
+        recheck = tuple(sampling.recheck if self.recheck is None else self.recheck)
+        smooth = tuple(sampling.smooth if self.smooth is None else self.smooth)
+        for name, classes in (("recheck", recheck), ("smooth", smooth)):
+            if not all(0 <= c < system.n_experts for c in classes):
+                raise TrajmoeError(f"{name} (--{name}): {system.name!r} has expert classes 0.."
+                                   f"{system.n_experts - 1}, got {', '.join(map(str, classes))}")
+        if set(recheck) & set(smooth):
+            self._overlap(recheck, smooth)
+        cold_fraction = (min(1.0, sampling.cold_samples / n) if self.cold_fraction is None
+                         else self.cold_fraction)
+        per_class = self.per_class
+        if per_class is None:
+            per_class = 0 if cold_fraction >= 1.0 else (
+                DEFAULT_PER_CLASS if sampling.per_class is None else sampling.per_class)
+        return dataclasses.replace(
+            self, cold_fraction=cold_fraction, per_class=per_class, recheck=recheck,
+            smooth=smooth, fill=self.fill or sampling.fill,
+            max_sweeps=sampling.max_sweeps if self.max_sweeps is None else self.max_sweeps)
+
+
+def _iterable(value):
+    try:
+        return list(value)
+    except TypeError:
+        return [value]  # not iterable: reported as it is
 
 
 class _Progress:
@@ -63,27 +192,18 @@ class _Progress:
 
 def generate(spec: str, out: str, *, split: str = "train", n: int | None = None, seed: int = 0,
              workers: int | None = 1, backend: str = "local", address: str | None = None,
-             neighbours: int = 8, max_sweeps: int | None = None, shard_size: int | None = None,
-             cold_fraction: float | None = None, fill_neighbours: int = 8,
-             per_class: int | None = None, fill: str | None = None,
-             recheck: tuple[int, ...] | None = None, smooth: tuple[int, ...] | None = None,
-             jit: bool = True, progress: bool = True):
+             settings: GeneratorSettings | None = None, progress: bool = True, **search):
     """Generate (or resume, or find complete) the dataset of system ``spec`` into ``out``.
 
-    ``cold_fraction``: share of the samples solved from every cold start (default: all when
-    n <= ``system.sampling.cold_samples`` (10,000 unless the system says), else a seeded subset
-    of that many); the others are first solved warm from their
-    ``fill_neighbours`` nearest cold-solved samples (all cold starts when none converges), then
-    everything is swept. ``per_class``: in the fill and the sweeps, try at most this many of the
-    candidate neighbours of each expert class, nearest first (0: all; default
-    ``system.sampling.per_class`` or 2 when only a subset is solved cold, else 0). ``fill``:
-    ``"nearest"`` (from the cold-solved samples) or ``"waves"`` (outward from them, each wave
-    from the samples solved before it; default ``system.sampling.fill``). ``max_sweeps``:
-    the cap of each run of sweeps, default ``system.sampling.max_sweeps``. ``recheck``: expert
-    classes whose samples get those classes' cold starts once the sweeps stop, the sweeps then
-    going on (default ``system.sampling.recheck``; ``()``: none). ``smooth``: expert classes
-    whose samples the sweeps re-solve only from neighbours of other classes (default
-    ``system.sampling.smooth``).
+    ``settings``: how every sample's optimum is searched for (``GeneratorSettings``; by default
+    the system's own ``Sampling``). ``**search``: its fields as keywords instead
+    (``generate(..., per_class=1)`` is ``settings=GeneratorSettings(per_class=1)``), not both.
+    ``workers``: processes (local; default 1) or Ray CPUs (default every CPU of the cluster).
+
+    Phases: every cold start on a subset (``cold_fraction``) of the samples, the others filled
+    warm from it (``fill``, ``fill_neighbours``), then neighbour sweeps (``neighbours``,
+    ``max_sweeps``, ``per_class``, ``smooth``) and, with ``recheck`` classes, a recheck and
+    sweeps again: ``GeneratorSettings`` has each one's meaning.
 
     Returns the loaded Dataset. Raises TrajmoeError for user errors (unknown system, bad
     arguments, a directory that holds something else).
@@ -91,6 +211,17 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     from optimal_control.backends import make_backend
     from optimal_control.registry import get_system
 
+    if search:
+        known = {f.name for f in dataclasses.fields(GeneratorSettings)}
+        if set(search) - known:
+            raise TypeError(f"generate() got unexpected keyword arguments "
+                            f"{sorted(set(search) - known)}")
+        if settings is not None:
+            raise TypeError("generate() takes settings= or GeneratorSettings' fields as keywords, "
+                            "not both")
+        settings = GeneratorSettings(**search)
+    elif settings is None:
+        settings = GeneratorSettings()
     if split not in ("train", "validation"):
         raise TrajmoeError(f"--split must be train or validation, got {split!r}")
     if n is not None and n < 1:
@@ -99,56 +230,33 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         workers = 1 if backend == "local" else 0
     elif workers < 1:
         raise TrajmoeError(f"--workers must be >= 1, got {workers}")
-    if neighbours < 0 or (max_sweeps is not None and max_sweeps < 0):
-        raise TrajmoeError("--neighbours and --max-sweeps must be >= 0")
-    if per_class is not None and per_class < 0:
-        raise TrajmoeError(f"--per-class must be >= 0, got {per_class}")
-    if fill is not None and fill not in FILL_MODES:
-        raise TrajmoeError(f"--fill must be one of {', '.join(FILL_MODES)}, got {fill!r}")
     system = get_system(spec)
-    recheck = tuple(system.sampling.recheck if recheck is None else recheck)
-    smooth = tuple(system.sampling.smooth if smooth is None else smooth)
-    for flag, classes in (("--recheck", recheck), ("--smooth", smooth)):
-        if not all(0 <= c < system.n_experts for c in classes):
-            raise TrajmoeError(f"{flag}: {system.name!r} has expert classes 0.."
-                               f"{system.n_experts - 1}, got {', '.join(map(str, classes))}")
-    if set(recheck) & set(smooth):
-        raise TrajmoeError(f"--recheck and --smooth share classes "
-                           f"{sorted(set(recheck) & set(smooth))}: a class is rugged or smooth")
-    backend_obj = make_backend(backend, workers, address)  # validates before anything is written
-    if max_sweeps is None:
-        max_sweeps = system.sampling.max_sweeps
     P = np.asarray(system.parameters(split, n, seed), dtype=float)
     n = len(P)
-    shard_size = int(shard_size or default_shard_size(n))
-    if cold_fraction is None:
-        cold_fraction = min(1.0, system.sampling.cold_samples / n)
-    if not 0.0 < cold_fraction <= 1.0:
-        raise TrajmoeError(f"--cold-fraction must be in (0, 1], got {cold_fraction}")
-    partial = cold_fraction < 1.0
-    if per_class is None:
-        per_class = 0 if not partial else (
-            DEFAULT_PER_CLASS if system.sampling.per_class is None else system.sampling.per_class)
-    n_shards = math.ceil(n / shard_size)
+    opts = settings.resolved(system, n)
+    backend_obj = make_backend(backend, workers, address)  # validates before anything is written
+    partial = opts.cold_fraction < 1.0
+    # a Ray cluster's CPUs are counted only once it is up: its shards are sized by n alone
+    shard_size = opts.shard_size or default_shard_size(n, workers or 1)
     config = {
         "system": system.name, "system_spec": spec, "settings_hash": system.settings_hash(),
         "settings_parts": system.settings_parts(),
         "split": split, "n": n, "seed": int(seed),
-        "generator": {"neighbours": int(neighbours), "max_sweeps": int(max_sweeps),
+        "generator": {"neighbours": opts.neighbours, "max_sweeps": opts.max_sweeps,
                       "shard_size": shard_size, "improve_rtol": solve.IMPROVE_RTOL,
-                      "cold_fraction": float(cold_fraction),
-                      "fill_neighbours": int(fill_neighbours) if partial else None,
-                      "codegen": bool(jit)},
+                      "cold_fraction": opts.cold_fraction,
+                      "fill_neighbours": opts.fill_neighbours if partial else None,
+                      "codegen": opts.jit},
     }
-    if per_class:  # absent when unlimited (datasets made before the option stay valid)
-        config["generator"]["per_class"] = int(per_class)
-    fill = fill or system.sampling.fill
-    if partial and fill != "nearest":  # absent for the original fill, likewise
-        config["generator"]["fill"] = fill
-    if recheck:  # likewise
-        config["generator"]["recheck"] = sorted(set(recheck))
-    if smooth:  # likewise
-        config["generator"]["smooth"] = sorted(set(smooth))
+    if opts.per_class:  # absent when unlimited (datasets made before the option stay valid)
+        config["generator"]["per_class"] = opts.per_class
+    if partial and opts.fill != "nearest":  # absent for the original fill, likewise
+        config["generator"]["fill"] = opts.fill
+    if opts.recheck:  # likewise
+        config["generator"]["recheck"] = list(opts.recheck)
+    if opts.smooth:  # likewise
+        config["generator"]["smooth"] = list(opts.smooth)
+    auto_shards = opts.shard_size is None
     out = os.fspath(out)
     if not out:
         raise TrajmoeError("--out must not be empty")
@@ -160,12 +268,13 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         manifest = ds_mod.read_manifest(out)
         if manifest.get("system") == system.name:
             ds_mod.check_same_system(f"dataset {out!r}", manifest, system)
+        config = _recorded_shard_size(manifest, config, auto_shards)
         if _same(manifest, config):
             shutil.rmtree(work, ignore_errors=True)  # a kill between manifest and cleanup
             return ds_mod.load_dataset(out, system=system)
         raise DatasetError(
-            f"{out!r} already holds a different dataset ({manifest['system']} {manifest['split']} "
-            f"n={manifest['n']} seed={manifest['seed']}); choose another --out or delete it")
+            f"{out!r} already holds a different dataset ({_describe(manifest)}): "
+            f"{_differences(config, manifest, auto_shards)}; choose another --out or delete it")
     lock = _lock(work, out) if os.path.isdir(work) else None  # one writer per directory
     if os.path.exists(run_path):
         try:
@@ -178,11 +287,12 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
                                "the command") from None
         if previous.get("system") == system.name:
             ds_mod.check_same_system(f"the unfinished run in {out!r}", previous, system)
+        config = _recorded_shard_size(previous, config, auto_shards)
         if not _same(previous, config):
             raise DatasetError(
-                f"{out!r} holds an unfinished run of something else ({previous['system']} "
-                f"{previous['split']} n={previous['n']} seed={previous['seed']}); rerun that "
-                f"command to finish it, or choose another --out")
+                f"{out!r} holds an unfinished run of something else ({_describe(previous)}): "
+                f"{_differences(config, previous, auto_shards)}; rerun that command to finish "
+                f"it, or choose another --out")
     elif os.path.isdir(out) and os.listdir(out):
         raise DatasetError(f"{out!r} exists and is not a trajmoe dataset directory; "
                            f"choose an empty or new --out")
@@ -202,7 +312,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
 
     clock = _Clock(work)  # before the compiler: the wall time includes it
     library = None
-    if jit:
+    if opts.jit:
         from optimal_control.ocp import compile_library
 
         def announce():
@@ -211,19 +321,19 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
                       "once per machine)…", file=sys.stderr, flush=True)
 
         library = compile_library(system, on_compile=announce)
-    shards = [np.arange(s * shard_size, min(n, (s + 1) * shard_size)) for s in range(n_shards)]
-    subset = solve.cold_subset(n, cold_fraction, seed)
-    nbrs = solve.neighbour_graph(system, P, neighbours)
+    shard_size = config["generator"]["shard_size"]  # perhaps the one the directory recorded
+    shards = [np.arange(s, min(n, s + shard_size)) for s in range(0, n, shard_size)]
+    subset = solve.cold_subset(n, opts.cold_fraction, seed)
+    nbrs = solve.neighbour_graph(system, P, opts.neighbours)
     if not partial:
         wave = np.zeros(n, dtype=np.int64)
-    elif fill == "waves":
-        graph = nbrs if fill_neighbours == neighbours else solve.neighbour_graph(
-            system, P, fill_neighbours)
+    elif opts.fill == "waves":
+        graph = nbrs if opts.fill_neighbours == opts.neighbours else solve.neighbour_graph(
+            system, P, opts.fill_neighbours)
         wave = solve.fill_waves(subset, graph)
     else:
         wave = np.where(subset, 0, 1)
-    plan = _Plan(wave, fill_neighbours, per_class, config["generator"].get("recheck", ()),
-                 config["generator"].get("smooth", ()))
+    plan = _Plan(wave, opts.fill_neighbours, opts.per_class, opts.recheck, opts.smooth)
 
     with backend_obj as be:
         # the state after the last phase, kept in memory from phase to phase (read from disk
@@ -235,7 +345,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         recheck_summary = None
         kinds = []
         series = 0  # sweeps since the fill or the recheck
-        nan_warnings = 0
+        eval_warnings = dict.fromkeys(solve.EVAL_WARNINGS, 0)
         while True:
             summary_path = os.path.join(work, f"phase-{phase:02d}.json")
             pdir = os.path.join(work, f"phase-{phase:02d}")
@@ -256,7 +366,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
                 state = after
             kind = plan.kind(phase)
             kinds.append(kind)
-            nan_warnings += int(summary.get("nan_warnings_this_session", 0))
+            for key in eval_warnings:  # phases of older versions counted no Inf warnings
+                eval_warnings[key] += int(summary.get(f"{key}_warnings_this_session", 0))
             if kind == "sweep":
                 sweeps.append(summary)
                 series += 1
@@ -265,13 +376,13 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
             elif kind == "recheck":
                 recheck_summary = summary
                 series = 0
-            if kind == "sweep" and (series >= max_sweeps or summary["improved"] == 0):
+            if kind == "sweep" and (series >= opts.max_sweeps or summary["improved"] == 0):
                 if not plan.recheck or plan.recheck_phase is not None:
                     break
                 plan.recheck_phase = phase + 1
             if kind == "recheck" and summary["improved"] == 0:
                 break
-            if max_sweeps == 0 and phase == plan.n_fill:
+            if opts.max_sweeps == 0 and phase == plan.n_fill:
                 break
             phase += 1
         if state is None:
@@ -279,7 +390,7 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
         cold = _load_phase(os.path.join(work, "phase-00"), shards, ("converged",))
         manifest = _finalize(out, system, config, P, shards, state, sweeps, clock, backend,
                              be.workers, library, int(cold["converged"].sum()),
-                             int(subset.sum()), fills, nan_warnings, kinds, recheck_summary)
+                             int(subset.sum()), fills, eval_warnings, kinds, recheck_summary)
     shutil.rmtree(work, ignore_errors=True)
     del manifest
     return ds_mod.load_dataset(out, system=system)
@@ -352,16 +463,57 @@ def _fill_summary(fills: list[dict]) -> dict | None:
         return fills[0] if fills else None
     out = {"phase": [f["phase"] for f in fills], "kind": "fill", "failed": fills[-1]["failed"],
            "warm_solves_total": fills[-1]["warm_solves_total"]}
-    for key in ("solves_this_session", "session_s", "nan_warnings_this_session"):
-        out[key] = sum(f[key] for f in fills)
+    for key in ("solves_this_session", "session_s", "nan_warnings_this_session",
+                "inf_warnings_this_session"):
+        out[key] = sum(f.get(key, 0) for f in fills)
     out["waves"] = fills
     return out
 
 
+REQUEST_KEYS = ("system", "split", "n", "seed", "generator")
+# what a generator setting absent from a record means (datasets made before it stay valid)
+ABSENT = {"per_class": 0, "fill": "nearest", "recheck": [], "smooth": []}
+
+
 def _same(a: dict, b: dict) -> bool:
     """Same request (the system itself is compared by ``dataset.check_same_system``)."""
-    keys = ("system", "split", "n", "seed", "generator")
-    return all(a.get(k) == b.get(k) for k in keys)
+    return all(a.get(k) == b.get(k) for k in REQUEST_KEYS)
+
+
+def _recorded_shard_size(recorded: dict, config: dict, auto: bool) -> dict:
+    """``config`` with the shard size that ``recorded`` (a manifest or run.json) holds, when the
+    size was not asked for (``auto``) and nothing else differs: the automatic size depends on
+    the worker count, and a rerun on other workers must find, or resume, the same dataset."""
+    generator = recorded.get("generator")
+    size = generator.get("shard_size") if isinstance(generator, dict) else None
+    if not auto or not isinstance(size, int) or isinstance(size, bool) or size < 1:
+        return config
+    candidate = {**config, "generator": {**config["generator"], "shard_size": size}}
+    return candidate if _same(recorded, candidate) else config
+
+
+def _describe(recorded: dict) -> str:
+    return (f"{recorded.get('system')} {recorded.get('split')} n={recorded.get('n')} "
+            f"seed={recorded.get('seed')}")
+
+
+def _differences(asked: dict, recorded: dict, auto_shards: bool) -> str:
+    """What of the request ``asked`` differs from ``recorded``, in one line: "n is 5 here, 48
+    there; max_sweeps is 6 here, 3 there". An automatic shard size is left out when other
+    settings differ (it follows from n and the workers)."""
+    def show(v):
+        return "none" if v is None else v if isinstance(v, str) else json.dumps(v)
+
+    found = [(k, asked.get(k), recorded.get(k)) for k in REQUEST_KEYS[:-1]
+             if asked.get(k) != recorded.get(k)]
+    a, r = (d.get("generator") if isinstance(d.get("generator"), dict) else {}
+            for d in (asked, recorded))
+    found += [(k, a.get(k, ABSENT.get(k)), r.get(k, ABSENT.get(k))) for k in sorted({*a, *r})
+              if a.get(k, ABSENT.get(k)) != r.get(k, ABSENT.get(k))]
+    if auto_shards and len(found) > 1:
+        found = [f for f in found if f[0] != "shard_size"]
+    return "; ".join(f"{k} is {show(x)} here, {show(y)} there" for k, x, y in found) or \
+        "the generator's settings differ"
 
 
 class _Clock:
@@ -485,10 +637,12 @@ def _run_phase(be, phase, spec, library, P, shards, prev, labels, nbrs, system, 
     busy = sorted((s for s in todo if work[s]), key=lambda s: -work[s])
     bar = _Progress(progress, int(counted.sum()), desc, initial=done_rows)
     bar.update(sum(int(counted[shards[s]].sum()) for s in parts))
-    failed = solves = nan_warnings = 0
+    failed = solves = 0
+    eval_warnings = dict.fromkeys(solve.EVAL_WARNINGS, 0)
     t0 = time.time()
     for res in be.imap_unordered(solve.run_task, (task(s, shards[s]) for s in busy)):
-        nan_warnings += int(res.get("nan_warnings", 0))
+        for key in eval_warnings:
+            eval_warnings[key] += int(res.get(f"{key}_warnings", 0))
         s = int(res["index"][0]) // len(shards[0])
         parts[s] = {key: res[key] for key in STATE_KEYS}
         write_arrays(_shard_path(pdir, s), {"index": res["index"], **parts[s]})
@@ -509,7 +663,7 @@ def _run_phase(be, phase, spec, library, P, shards, prev, labels, nbrs, system, 
                "failed": int((~state["converged"] & solved).sum()),
                "improved": int(state["changed"].sum()) if kind in ("sweep", "recheck") else None,
                "solves_this_session": solves, "session_s": time.time() - t0,
-               "nan_warnings_this_session": nan_warnings}
+               **{f"{key}_warnings_this_session": c for key, c in eval_warnings.items()}}
     if phase > 0:
         summary["warm_solves_total"] = int(state["n_warm"].sum())
     if kind == "sweep":
@@ -544,7 +698,7 @@ def _plain(opts: dict) -> dict:
 
 
 def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, workers, library,
-              cold_converged, cold_samples, fills, nan_warnings, kinds, recheck):
+              cold_converged, cold_samples, fills, eval_warnings, kinds, recheck):
     conv = state["converged"].astype(bool)
     Z = state["z"]
     labels = np.full(len(P), -1, dtype=np.int64)
@@ -592,9 +746,9 @@ def _finalize(out, system, config, P, shards, state, sweeps, clock, backend, wor
             "starts_per_sample": len(system.ocp.starts),
             "cold_solves": int((state["start_status"] != solve.NOT_TRIED).sum()),
             "warm_solves": int(state["n_warm"].sum()),
-            # CasADi "NaN detected" warnings, counted instead of printed (by the process that
-            # completed each phase)
-            "nan_warnings": nan_warnings,
+            # CasADi "NaN detected" and "Inf detected" warnings, counted instead of printed
+            # (by the process that completed each phase)
+            "nan_warnings": eval_warnings["nan"], "inf_warnings": eval_warnings["inf"],
         },
         "phases": kinds,
         "fill": _fill_summary(fills),

@@ -96,41 +96,53 @@ def _empty_state(n: int, tr, n_starts: int) -> dict:
 def run_task(task: dict) -> dict:
     """Execute one (phase, shard) task. Pure: the result depends only on the task's contents.
 
-    ``nan_warnings`` in the result counts CasADi's "... failed: NaN detected ..." lines of the
-    task's solves (counted, not printed: a hard OCP writes hundreds)."""
+    ``nan_warnings`` and ``inf_warnings`` in the result count CasADi's "... failed: NaN
+    detected ..." and "... failed: Inf detected ..." lines of the task's solves (counted, not
+    printed: a hard OCP writes hundreds)."""
     tr = worker_transcription(task["spec"], task.get("library"))
     kind = task.get("kind", "cold" if task["phase"] == 0 else "sweep")
     run = {"cold": _run_cold, "fill": _run_fill, "recheck": _run_recheck}.get(kind, _run_sweep)
-    with counted_nan_warnings() as count:
+    with counted_eval_warnings() as count:
         result = run(tr, task)
-    result["nan_warnings"] = count[0]
+    result["nan_warnings"], result["inf_warnings"] = count["nan"], count["inf"]
     return result
 
 
-@contextlib.contextmanager
-def counted_nan_warnings():
-    """Count CasADi's NaN-evaluation warnings instead of printing them; yields [count].
+#: the markers of CasADi's non-finite evaluation warnings, by the key they are counted under
+EVAL_WARNINGS = {"nan": "NaN detected", "inf": "Inf detected"}
 
-    CasADi's C++ core writes them to file descriptor 2 directly (not through ``sys.stderr``),
-    so the descriptor itself is pointed at a temporary file meanwhile; every other line is
-    passed on to stderr afterwards."""
-    count = [0]
+
+@contextlib.contextmanager
+def counted_eval_warnings():
+    """Count CasADi's non-finite evaluation warnings ("... failed: NaN detected ..." and
+    "... failed: Inf detected ...") instead of printing them; yields {"nan": n, "inf": n}.
+
+    CasADi's Python binding writes them through ``sys.stderr``, and C++ code (IPOPT's, CasADi's
+    own outside Python) to file descriptor 2, so both point at one temporary file meanwhile
+    (a replaced ``sys.stderr``, as in a notebook or under pytest, does not write to the
+    descriptor); every other line is passed on to stderr afterwards."""
+    count = dict.fromkeys(EVAL_WARNINGS, 0)
     sys.stderr.flush()
-    saved = os.dup(2)
+    saved, saved_stream = os.dup(2), sys.stderr
     with tempfile.TemporaryFile() as tmp:
         os.dup2(tmp.fileno(), 2)
+        # the same open file as the descriptor: one offset, the lines in their order
+        sys.stderr = open(tmp.fileno(), "w", encoding="utf-8", errors="replace",  # noqa: SIM115
+                          closefd=False, buffering=1)
         try:
             yield count
         finally:
-            sys.stderr.flush()
+            sys.stderr.close()
+            sys.stderr = saved_stream
             os.dup2(saved, 2)
             os.close(saved)
             tmp.seek(0)
             for line in tmp.read().decode(errors="replace").splitlines(keepends=True):
-                if "NaN detected" in line:
-                    count[0] += 1
-                else:
+                kind = next((k for k, mark in EVAL_WARNINGS.items() if mark in line), None)
+                if kind is None:
                     sys.stderr.write(line)
+                else:
+                    count[kind] += 1
             sys.stderr.flush()
 
 
@@ -456,7 +468,7 @@ def audit_task(task: dict, tr=None) -> tuple[list[int], int]:
     tr = tr or worker_transcription(task["spec"], task["library"])
     zx, zg = np.zeros(tr.nw), np.zeros(tr.ng)
     found = []
-    with counted_nan_warnings():
+    with counted_eval_warnings():
         for i, p, cost, nbrs in zip(task["indices"], task["P"], task["cost"],
                                     task["neighbours"], strict=True):
             better = False

@@ -375,3 +375,127 @@ def test_atomic_writers_rename_into_place_and_leave_nothing_on_failure(tmp_path)
 def test_manifest_versions_keep_their_packages(reference):
     assert set(reference.manifest["versions"]) == {
         "python", "trajmoe", "casadi", "mujoco", "numpy", "scipy", "pyarrow", "scikit-learn"}
+
+
+INF_HINGE = (
+    "import dataclasses\n"
+    "import casadi as ca\n"
+    "from tests.minimal_system import make_system as _make\n"
+    "def make_system():\n"
+    "    return dataclasses.replace(_make(), name='infhinge', dynamics=lambda x, u: "
+    "ca.vertcat(x[1], u[0] + ca.if_else(x[0] < -0.3, ca.inf, 0)), _cache={})\n")
+
+
+def test_inf_warnings_are_counted_not_printed(tmp_path, capfd):
+    """Dynamics that are +inf for q < -0.3: CasADi's "Inf detected" warnings (written by its
+    C++ core to file descriptor 2) are counted beside the NaN ones, in the manifest and in
+    ``dataset info``, and none reaches stderr."""
+    from eval.cmd_data import format_info
+
+    plugin = tmp_path / "infhinge.py"
+    plugin.write_text(INF_HINGE)
+    ds = generate(str(plugin), tmp_path / "ds", split="validation", n=6, max_sweeps=0,
+                  jit=False, progress=False)
+    err = capfd.readouterr().err
+    assert "Inf detected" not in err and "NaN detected" not in err
+    counts = ds.manifest["counts"]
+    assert counts["inf_warnings"] > 0 and counts["nan_warnings"] == 0
+    text = format_info(ds.info())
+    assert f"Inf        {counts['inf_warnings']} CasADi 'Inf detected' warnings" in text
+    assert "NaN  " not in text
+
+
+def test_eval_warnings_are_counted_by_kind_and_other_lines_pass(capfd):
+    import casadi as ca
+
+    from optimal_control.solve import counted_eval_warnings
+
+    x = ca.SX.sym("x")
+    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 3}
+    inf = ca.nlpsol("inf", "ipopt", {"x": x, "f": (x - 1) ** 2, "g": 1 / x}, opts)
+    nan = ca.nlpsol("nan", "ipopt", {"x": x, "f": ca.sqrt(x)}, opts)
+    with counted_eval_warnings() as count:
+        inf(x0=0.0, lbg=-10, ubg=10)
+        nan(x0=-1.0)
+        os.write(2, b"an unrelated line\n")
+    assert count["inf"] > 0 and count["nan"] > 0
+    err = capfd.readouterr().err
+    assert "detected" not in err and "an unrelated line\n" in err
+    # manifests made before Inf warnings were counted: no Inf line
+    from eval.cmd_data import format_info
+
+    assert "Inf " not in format_info({**_INFO, "nan_warnings": 3, "inf_warnings": None})
+
+
+_INFO = {"directory": "d", "system": "s", "split": "train", "seed": 0, "settings_hash": "h",
+         "manifest_hash": "c", "samples": 1, "converged": 1, "converged_fraction": 1.0,
+         "failures_by_status": {}, "class_counts": [1], "class_shares": [1.0], "tf_mean": 1.0,
+         "tf_std": 0.0, "tf_min": 1.0, "tf_max": 1.0, "cost_mean": 1.0, "sweeps": [],
+         "best_from_sweep": 0, "wall_time_s": 1.0}
+
+
+def test_a_different_dataset_is_refused_naming_what_differs(reference, tmp_path, capsys):
+    # settings that differ, each with its value here and there; the automatic shard size
+    # (which follows from n and the workers) is left out
+    assert _cli(["generate", "pendulum", "--out", str(reference.directory), "--n", "5",
+                 "--seed", str(SEED), "--max-sweeps", "2", "--per-class", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert (f"already holds a different dataset (pendulum train n={N} seed={SEED}): "
+            f"n is 5 here, {N} there; max_sweeps is 2 here, 6 there; per_class is 1 here, "
+            f"0 there; choose another --out") in err
+    # an unfinished run of another request, likewise
+    work = tmp_path / "ds" / ".work"
+    work.mkdir(parents=True)
+    (work / "run.json").write_text(json.dumps({**reference.manifest, "seed": SEED + 1}))
+    with pytest.raises(DatasetError, match=rf"unfinished run of something else \(pendulum "
+                       rf"train n={N} seed={SEED + 1}\): seed is {SEED} here, {SEED + 1} "
+                       rf"there; rerun that command"):
+        _gen(tmp_path / "ds")
+
+
+def test_shard_size_gives_small_sets_every_worker():
+    from optimal_control.generate import default_shard_size
+
+    assert [default_shard_size(n, 2) for n in (1, 12, 20, 30)] == [1, 6, 10, 15]
+    # large sets keep the size of n alone
+    for n, workers in ((40, 2), (1281, 2), (1000, 16), (20000, 2), (120009, 64)):
+        assert default_shard_size(n, workers) == default_shard_size(n) == int(
+            min(500, max(16, -(-n // 24))))
+
+
+def test_small_set_on_two_workers_same_data_and_kept_layout(tmp_path, monkeypatch):
+    """n = 12 on 2 workers: two shards (one per worker), the same per-sample data as one shard
+    on 1 worker; a rerun or a resume on another worker count keeps the recorded layout."""
+    from optimal_control import solve as solve_mod
+
+    kw = dict(split="validation", n=12, seed=2, cold_fraction=0.5, progress=False)
+    two = generate("pendulum", tmp_path / "two", workers=2, **kw)
+    one = generate("pendulum", tmp_path / "one", workers=1, **kw)
+    assert [s["rows"] for s in two.manifest["shards"]] == [6, 6]
+    assert [s["rows"] for s in one.manifest["shards"]] == [12]
+    for key in ("z", "cost", "label", "source_phase", "source_neighbour", "n_warm"):
+        np.testing.assert_array_equal(two.meta[key] if key != "z" else two.Z,
+                                      one.meta[key] if key != "z" else one.Z)
+    # complete: found again on the other worker count
+    assert generate("pendulum", tmp_path / "two", workers=1, **kw).manifest_hash == \
+        two.manifest_hash
+    assert generate("pendulum", tmp_path / "one", workers=2, **kw).manifest_hash == \
+        one.manifest_hash
+
+    class Stop(Exception):
+        pass
+
+    real = solve_mod.run_task
+
+    def stopping(task):
+        if task.get("kind") == "sweep":
+            raise Stop  # stopped after the cold starts and the fill, on 1 worker
+        return real(task)
+
+    monkeypatch.setattr(solve_mod, "run_task", stopping)
+    with pytest.raises(Stop):
+        generate("pendulum", tmp_path / "cut", workers=1, **kw)
+    monkeypatch.setattr(solve_mod, "run_task", real)
+    resumed = generate("pendulum", tmp_path / "cut", workers=2, **kw)
+    assert resumed.manifest_hash == one.manifest_hash

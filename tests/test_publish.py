@@ -33,6 +33,14 @@ def test_publish_copies_the_report_and_its_figures_with_links_that_resolve(tmp_p
     assert (to / "demo" / "success.png").read_bytes() == b"\x89PNG fake"
     assert (to / "demo" / "table1.json").is_file() and (to / "demo" / "stages.json").is_file()
     assert not (to / "demo" / "stale.png").exists()
+    # a hand-written analysis below the marker survives a second publication
+    from eval.publish import ANALYSIS_MARKER
+
+    (to / "demo.md").write_text(page + f"\n{ANALYSIS_MARKER}\n\nWhy row a is low.\n")
+    assert cli("publish", run, "--to", to).returncode == 0
+    again = (to / "demo.md").read_text()
+    assert again.startswith(page.rstrip("\n"))
+    assert again.endswith(f"{ANALYSIS_MARKER}\n\nWhy row a is low.\n")
 
 
 def test_publish_refuses_what_is_no_report_in_one_line(tmp_path, cli):
