@@ -220,7 +220,8 @@ def _ppo_row(cfg: ExperimentConfig, system: System, region: str, val, tracker, o
                n_envs=cfg.rl.n_envs, progress=not quiet)
     policy = Policy(run)
     states = val.P if region == "full" else region_states(system, region, len(val), cfg.seed)
-    identity = {k: policy.config.get(k) for k in ("system", "region", "seed", "hyperparams")}
+    identity = {k: policy.config.get(k) for k in ("system", "system_parts", "rl_task", "region",
+                                                  "seed", "hyperparams")}
     ev = evaluate(policy, states, tracker, task=TaskSpec.make(system), workers=cfg.workers,
                   cache=out / "rollouts" / f"ppo-{region}.npz",
                   key={"ppo": identity, "timesteps": policy.timesteps,

@@ -420,3 +420,23 @@ def test_one_evaluation_path_for_the_oracle_a_model_and_a_policy(small_data, tmp
     r = policy.rollouts
     assert (r.steps[~r.reached] == task.max_steps).all() and (r.steps[r.reached] < 100).all()
     assert np.isfinite(policy.rollouts.returns).all()
+
+
+def test_cached_rollouts_are_bound_to_the_mujoco_model_that_made_them(tmp_path):
+    """Two model variants with the same states and tracker settings are two computations: the
+    cache of one is never handed to the other."""
+    from eval.evaluation import Oracle, evaluate
+    from optimal_control import get_system
+    from tracking import Tracker, random_reference
+
+    system = get_system("pendulum")
+    X0, Z = random_reference(system, 6, tf=(1.0, 2.0))
+    nominal = Tracker(system, settle_time=0.5)
+    heavy = Tracker(system, settle_time=0.5, model=system.variant(mass_scale=1.5).model())
+    assert nominal.settings()["model"] != heavy.settings()["model"]
+    cache = tmp_path / "rollouts.npz"
+    a = evaluate(Oracle(Z), X0, nominal, cache=cache, key={"model": "oracle"}, workers=1)
+    b = evaluate(Oracle(Z), X0, heavy, cache=cache, key={"model": "oracle"}, workers=1)
+    assert not np.allclose(a.rollouts.final_state, b.rollouts.final_state)
+    again = evaluate(Oracle(Z), X0, heavy, cache=cache, key={"model": "oracle"}, workers=1)
+    np.testing.assert_array_equal(again.rollouts.final_state, b.rollouts.final_state)

@@ -300,3 +300,25 @@ def test_an_experiment_config_with_an_rl_table_adds_a_ppo_row(tmp_path, cli):
     res = cli("run", path, "--out", tmp_path / "bad")
     assert res.returncode == 2 and "unknown region 'nope'" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
+def test_a_ppo_run_of_an_edited_system_is_refused_not_reused(tmp_path):
+    """The run's identity holds the system's hashes: after an MJCF edit under the same name and
+    file, the old policy is not handed back."""
+    from eval.rl import train
+    from optimal_control import registry
+    from optimal_control.errors import TrajmoeError
+
+    plugin = tmp_path / "edited.py"
+    body = "from optimal_control import get_system\n\ndef make_system():\n    return {}\n"
+    plugin.write_text(body.format('get_system("vehicle")'))
+    spec, out = f"{plugin}:make_system", tmp_path / "run"
+    first = train("small", out=out, system=spec, steps=512, progress=False, hyperparams=TINY)
+    assert first.timesteps == 512
+    plugin.write_text(body.format('get_system("vehicle").variant(mass_scale=1.5)'))
+    registry._file_registry.cache_clear()  # a new process would read the edited file
+    try:
+        with pytest.raises(TrajmoeError, match="different PPO run .*the system's mjcf"):
+            train("small", out=out, system=spec, steps=512, progress=False, hyperparams=TINY)
+    finally:
+        registry._file_registry.cache_clear()

@@ -220,7 +220,13 @@ class Tracker:
         self._planning: dict[int, PlanningModel] = {}
 
     def settings(self) -> dict:
+        """What the rollouts depend on besides the states and the references: the controller's
+        settings and (``model``) the fingerprint of the MuJoCo model simulated, so that results
+        cached for one model variant are never handed to another."""
+        from optimal_control.system import model_fingerprint
+
         return {
+            "model": model_fingerprint(self.model),
             "control_period": self.control_period, "physics_timestep": self.timestep,
             "settle_time": self.settle_time, "interpolation": self.interpolation,
             "substeps": self.substeps, "divergence_limit": self.divergence_limit,

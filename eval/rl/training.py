@@ -15,6 +15,8 @@ Requires the ``rl`` extra (stable-baselines3, gymnasium).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import hashlib
 import json
 import os
 import re
@@ -29,8 +31,8 @@ from optimal_control.errors import TrajmoeError
 from optimal_control.files import atomic_path, atomic_write_json, package_versions
 
 __all__ = ["RL_PACKAGES", "TrainResult", "corruption_is_an_error", "latest_checkpoint",
-           "make_vec_env", "read_curve", "read_run_json", "require_rl", "train",
-           "write_run_json"]
+           "make_vec_env", "read_curve", "read_run_json", "require_rl", "run_model_identity",
+           "train", "write_run_json"]
 
 # what a run's config.json records under "versions", beside Python
 RL_PACKAGES = ("stable-baselines3", "gymnasium", "torch")
@@ -233,6 +235,19 @@ def corruption_is_an_error(path: Path):
                            "previous checkpoint, or retrain") from None
 
 
+def run_model_identity(system: str) -> dict:
+    """What a PPO run depends on in its system, besides the name: the hashes of the OCP, the
+    planning model and the compiled MJCF (``System.settings_parts``) and of the RL task, so that
+    a run trained before any of them changed is refused, never reused."""
+    from optimal_control.registry import get_system
+
+    sys_ = get_system(system)
+    task = None if sys_.rl_task is None else dataclasses.asdict(sys_.rl_task)
+    blob = json.dumps(task, sort_keys=True, default=list).encode()
+    return {"system_parts": sys_.settings_parts(),
+            "rl_task": hashlib.sha256(blob).hexdigest()[:16]}
+
+
 def train(region: str, *, out: str | os.PathLike, system: str | None = None,
           steps: int | None = None, seed: int = 0, n_envs: int | None = None,
           vec: str = "dummy", checkpoint_every: int = 100_000, keep_checkpoints: int = 3,
@@ -267,7 +282,8 @@ def train(region: str, *, out: str | os.PathLike, system: str | None = None,
     if hp["n_envs"] < 1:
         raise TrajmoeError("--n-envs must be a positive integer")
     out = Path(out)
-    identity = {"system": system, "region": region, "seed": int(seed), "hyperparams": hp}
+    identity = {"system": system, **run_model_identity(system), "region": region,
+                "seed": int(seed), "hyperparams": hp}
     cfg_path = out / "config.json"
     if out.is_dir() and any(out.iterdir()) and not cfg_path.exists():
         raise TrajmoeError(f"{out} exists and is not a PPO run directory; choose an empty or "
@@ -275,10 +291,13 @@ def train(region: str, *, out: str | os.PathLike, system: str | None = None,
     if cfg_path.exists():
         old = read_run_json(cfg_path)
         if {k: old.get(k) for k in identity} != identity:
-            diff = [k for k in identity if old.get(k) != identity[k]]
+            diff = [k for k in identity if old.get(k) != identity[k] and k != "system_parts"]
+            diff += [f"the system's {part}" for part in sorted(identity["system_parts"])
+                     if (old.get("system_parts") or {}).get(part)
+                     != identity["system_parts"][part]]
             raise TrajmoeError(
                 f"{out} holds a different PPO run ({', '.join(diff)} differ); choose another "
-                "--out or delete it"
+                "--out or delete it to train anew"
             )
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(threads))
