@@ -1,5 +1,11 @@
 """The system registry: entry points of group ``trajmoe.systems`` plus local files.
 
+A system spec is a string, so that worker processes and Ray workers rebuild the very system a
+run uses: a registered name (``pendulum``), a file (``path/to/file.py:factory``), either with
+model edits in brackets (``pendulum[mass_scale=1.25]``, ``path.py:f[timestep=0.001]``:
+``System.variant``'s arguments). A variant's datasets, models and rollouts carry its own
+hashes, never the nominal system's.
+
 A broken plugin never stops the others from loading: each entry records its own error, and the
 error is raised only when that system is selected. Entry points are loaded lazily: ``get(name)``
 imports and builds only that plugin; ``entries()`` (``trajmoe systems``) builds every one. The
@@ -12,6 +18,7 @@ import functools
 import hashlib
 import importlib.util
 import os
+import re
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -201,9 +208,50 @@ def _file_registry() -> Registry:
     return Registry(discover=False)
 
 
+_VARIANT = re.compile(r"^(?P<base>[^\[\]]+)\[(?P<edits>[^\[\]]*)\]$")
+#: The model edits a spec may carry in brackets: ``System.variant``'s keyword arguments.
+VARIANT_EDITS = ("mass_scale", "timestep")
+
+
+def split_spec(spec: str) -> tuple[str, dict[str, float]]:
+    """``(base spec, model edits)`` of a system spec: ``"pendulum[mass_scale=1.5]"`` ->
+    ``("pendulum", {"mass_scale": 1.5})``; TrajmoeError naming an unknown edit or a bad value."""
+    match = _VARIANT.match(spec.strip())
+    if match is None:
+        if "[" in spec or "]" in spec:
+            raise TrajmoeError(f"system {spec!r}: write model edits as NAME[key=value,...], "
+                               f"e.g. NAME[mass_scale=1.25] (keys: {', '.join(VARIANT_EDITS)})")
+        return spec, {}
+    edits = {}
+    for item in filter(None, (part.strip() for part in match["edits"].split(","))):
+        key, _, value = (t.strip() for t in item.partition("="))
+        if key not in VARIANT_EDITS:
+            raise TrajmoeError(f"system {spec!r}: unknown model edit {key!r} (known: "
+                               f"{', '.join(VARIANT_EDITS)})")
+        try:
+            number = float(value)
+        except ValueError:
+            raise TrajmoeError(f"system {spec!r}: {key} needs a number, got {value!r}") from None
+        if not number > 0:
+            raise TrajmoeError(f"system {spec!r}: {key} must be positive, got {value}")
+        edits[key] = number
+    return match["base"].strip(), edits
+
+
+@functools.cache
+def _variant(base: str, edits: tuple[tuple[str, float], ...]) -> System:
+    return get_system(base).variant(**dict(edits))
+
+
 def get_system(spec: str, registry: Registry | None = None) -> System:
-    """A system by registry name, or from ``path/to/file.py[:factory]``; built once per process
-    (with the default registry)."""
+    """A system by registry name, or from ``path/to/file.py[:factory]``, optionally with model
+    edits (``pendulum[mass_scale=1.25]``); built once per process (with the default
+    registry)."""
+    base, edits = split_spec(spec)
+    if edits:
+        if registry is not None:
+            return get_system(base, registry).variant(**edits)
+        return _variant(base, tuple(sorted(edits.items())))
     if spec.partition(":")[0].endswith(".py"):
         # files in their own registry: a file's system never replaces an installed one
         entry = (registry or _file_registry()).load_file(spec)

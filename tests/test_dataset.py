@@ -499,3 +499,21 @@ def test_small_set_on_two_workers_same_data_and_kept_layout(tmp_path, monkeypatc
     monkeypatch.setattr(solve_mod, "run_task", real)
     resumed = generate("pendulum", tmp_path / "cut", workers=2, **kw)
     assert resumed.manifest_hash == one.manifest_hash
+
+
+def test_a_model_variant_is_a_spec_that_workers_rebuild(tmp_path, cli):
+    """`NAME[mass_scale=...]` names a variant everywhere a system is asked for: worker
+    processes rebuild it from the spec, and its dataset carries its own hash."""
+    from optimal_control import get_system, load_dataset
+
+    spec = "pendulum[mass_scale=1.5]"
+    done = cli("generate", spec, "--split", "validation", "--n", "6", "--workers", "2",
+               "--no-codegen", "--quiet", "--out", tmp_path / "heavy")
+    assert done.returncode == 0, done.stderr
+    heavy = load_dataset(tmp_path / "heavy")
+    assert heavy.system.name == spec and heavy.converged.all()
+    assert heavy.system.model().body_mass[1] == 1.5 * get_system("pendulum").model().body_mass[1]
+    assert heavy.manifest["settings_hash"] != get_system("pendulum").settings_hash()
+    bad = cli("generate", "pendulum[mass=2]", "--out", tmp_path / "bad")
+    assert bad.returncode == 2 and "unknown model edit 'mass'" in bad.stderr
+    assert not (tmp_path / "bad").exists()
