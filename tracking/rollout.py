@@ -179,12 +179,18 @@ class Tracker:
         model: an MjModel to simulate instead of the system's own (e.g. a perturbed variant);
             the controller still plans with the nominal CasADi model. The Tracker simulates a
             copy (with collision detection off when no geom pair can collide).
+        latency: control latency in physics steps: each control reaches the actuators that
+            many steps after the state it was computed from was read (0: none).
+        obs_noise: standard deviation of Gaussian noise on the state the feedback sees, one
+            per state (or one for all); the physics and the success judge the true state.
+        noise_seed: seed of that noise; rollout i's noise depends only on (noise_seed, i).
     """
 
     def __init__(self, system: System, control_rate: float | None = None,
                  settle_time: float | None = None, Q=None, R=None, Qf=None,
                  interpolation: str | None = None, substeps: int | None = None,
-                 divergence_limit: float | None = None, max_tf: float | None = None, model=None):
+                 divergence_limit: float | None = None, max_tf: float | None = None, model=None,
+                 latency: int = 0, obs_noise=None, noise_seed: int = 0):
         # arguments left None take the system's defaults (``system.tracking``)
         d = system.tracking
         control_rate = d.control_rate if control_rate is None else control_rate
@@ -215,6 +221,15 @@ class Tracker:
         self.substeps = int(substeps)
         self.divergence_limit = float(divergence_limit)
         self.max_tf = 2.0 * system.ocp.tf_bounds[1] if max_tf is None else float(max_tf)
+        if not (isinstance(latency, int | np.integer) and latency >= 0):
+            raise ValueError(f"latency must be a whole number of physics steps >= 0, got "
+                             f"{latency!r}")
+        self.latency = int(latency)
+        noise = np.zeros(system.nx) if obs_noise is None else np.broadcast_to(
+            np.asarray(obs_noise, dtype=float), (system.nx,)).copy()
+        if not (np.isfinite(noise).all() and (noise >= 0).all()):
+            raise ValueError(f"obs_noise must be >= 0 per state, got {obs_noise!r}")
+        self.obs_noise, self.noise_seed = noise, int(noise_seed)
         self.u_lower = np.asarray(system.ocp.u_lower, dtype=float)
         self.u_upper = np.asarray(system.ocp.u_upper, dtype=float)
         self._planning: dict[int, PlanningModel] = {}
@@ -231,8 +246,17 @@ class Tracker:
             "settle_time": self.settle_time, "interpolation": self.interpolation,
             "substeps": self.substeps, "divergence_limit": self.divergence_limit,
             "max_tf": self.max_tf, "Q": self.Q.tolist(), "R": self.R.tolist(),
-            "Qf": self.Qf.tolist(),
+            "Qf": self.Qf.tolist(), **self.effects(),
         }
+
+    def effects(self) -> dict:
+        """The simulation effects set (latency, observation noise), none when nominal."""
+        out = {}
+        if self.latency:
+            out["latency"] = self.latency
+        if self.obs_noise.any():
+            out.update(obs_noise=self.obs_noise.tolist(), noise_seed=self.noise_seed)
+        return out
 
     def planning_model(self, threads: int = 1) -> PlanningModel:
         if threads not in self._planning:
@@ -268,7 +292,7 @@ class Tracker:
         n = X0.shape[0]
         workers = max(1, int(workers))
         if n == 0:
-            return self._run_chunk(X0, Z, workers, record)
+            return self._run_chunk(X0, Z, workers, record, np.arange(0))
         # chunks of similar length (sorted by tf): less padding, bounded memory; the results
         # do not depend on the chunking
         with np.errstate(invalid="ignore"):
@@ -283,7 +307,7 @@ class Tracker:
                    and (stop + 1 - start) * steps[order[stop]] <= self.MAX_CHUNK_STEPS):
                 stop += 1
             idx = order[start:stop]
-            parts.append(self._run_chunk(X0[idx], Z[idx], workers, record))
+            parts.append(self._run_chunk(X0[idx], Z[idx], workers, record, idx))
             if progress is not None:
                 progress(stop)
             start = stop
@@ -352,7 +376,17 @@ class Tracker:
                       "max_steps": task.max_steps}, returns=returns, reached=reached)
 
     # ------------------------------------------------------------------------------------------
-    def _run_chunk(self, X0, Z, workers, record) -> RolloutResults:
+    def _observation_noise(self, rows: np.ndarray, periods: int) -> np.ndarray | None:
+        """(len(rows), periods, nx) noise of rollouts ``rows`` (their indices in the batch)."""
+        if not self.obs_noise.any():
+            return None
+        if len(rows) == 0:
+            return np.zeros((0, periods, self.system.nx))
+        return np.stack([np.random.default_rng(np.random.SeedSequence([self.noise_seed, int(i)]))
+                         .normal(size=(periods, self.system.nx)) for i in rows]).reshape(
+            len(rows), periods, self.system.nx) * self.obs_noise
+
+    def _run_chunk(self, X0, Z, workers, record, rows) -> RolloutResults:
         s = self.system
         n, nx, nu = X0.shape[0], s.nx, s.nu
         dt = self.control_period
@@ -400,6 +434,7 @@ class Tracker:
 
         ids_all = np.flatnonzero(live)
         last = np.full((n, nx), np.nan)
+        noise = self._observation_noise(rows, J + 1)
 
         def control(j, rows, x, warned):
             """TVLQR at period j: stop failed and finished rollouts, feedback for the rest."""
@@ -418,14 +453,16 @@ class Tracker:
             go = ~fail & (j < n_steps[ids])
             if not go.any():
                 return np.zeros((0, nu)), go
-            u = ur[ids[go], j] - np.einsum("nij,nj->ni", K[ids[go], j], e[go])
+            seen = e if noise is None else e + noise[ids, j]  # what the feedback sees
+            u = ur[ids[go], j] - np.einsum("nij,nj->ni", K[ids[go], j], seen[go])
             u = np.clip(u, self.u_lower, self.u_upper)
             if record:
                 controls[ids[go], j] = u
             return u, go
 
         loop = closed_loop(self.model, s, x0[ids_all], ur[ids_all, 0], control,
-                           max_periods=J, nstep=self.physics_per_control, workers=workers)
+                           max_periods=J, nstep=self.physics_per_control, workers=workers,
+                           delay=self.latency)
         final[ids_all], steps[ids_all] = last[ids_all], loop.steps
         hit = ids_all[loop.collision]
         final[hit] = loop.final[loop.collision]
@@ -472,7 +509,7 @@ class LoopOutcome:
 
 
 def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, *,
-                max_periods: int, nstep: int, workers: int = 1) -> LoopOutcome:
+                max_periods: int, nstep: int, workers: int = 1, delay: int = 0) -> LoopOutcome:
     """n closed-loop simulations of ``model`` in one ``mujoco.batch.Batch``, one control period
     (``nstep`` physics steps, zero-order hold of ``ctrl = system.mujoco.ctrl(x, u)``) at a time.
 
@@ -482,6 +519,10 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
     (``ids`` the simulations' indices, ``warned`` those with a new MuJoCo warning) returns
     ``(u, go)``: the mask of ``ids`` that step on and their controls u (go.sum(), nu); the
     others stop at period j. Every simulation stops after period ``max_periods``.
+
+    ``delay``: control latency in physics steps: the control decided at a period reaches the
+    actuators ``delay`` physics steps later (until then the one before holds; zero before the
+    first).
 
     A system with ``obstacle_geoms`` is stepped by ``Batch.rollout``, which reports the contact
     count after every physics step: a simulation that touches an obstacle stops there
@@ -508,6 +549,9 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
     ctrl_b[:] = 0.0
     running = np.ones(n, dtype=bool)
     warn0 = batch.warning[:, :, 1].sum(axis=1).copy()
+    # the controls of the last periods, for the latency: period j applies those of j - lag
+    lag, split = divmod(int(delay), nstep)
+    history = np.zeros((n, lag + 2, model.nu))
     with np.errstate(invalid="ignore", over="ignore"):
         for j in range(max_periods + 1):
             ids = np.flatnonzero(running)
@@ -525,23 +569,42 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
             if not go.any():
                 break
             ids = ids[go]
-            ctrl_b[ids] = mp.ctrl(x[go], u)
+            history[ids, j % (lag + 2)] = mp.ctrl(x[go], u)
+
+            # (physics steps, controls) of this period: the controls decided at period j - lag,
+            # after `split` steps of the ones before (zero before the first period)
+            held = [history[ids, k % (lag + 2)] if k >= 0 else np.zeros((len(ids), model.nu))
+                    for k in (j - lag - 1, j - lag)]
+            parts = [(split, held[0])] if split else []
+            parts.append((nstep - split, held[1]))
             bad = np.zeros(len(ids), dtype=bool)
             rec = None
             if system.obstacle_geoms:  # buffers of ours survive an engine error in the call
                 rec = {"ncon": np.zeros((len(ids), nstep), np.int32),
                        "qpos": np.zeros((len(ids), nstep, model.nq)),
                        "qvel": np.zeros((len(ids), nstep, model.nv))}
-            try:
-                if rec is not None:
-                    batch.rollout(nstep, ids=ids, record=tuple(rec), out=rec)
-                else:
-                    batch.step(ids, nstep=nstep)
-            except mujoco.batch.SimulationError as exc:  # an engine error: those stop
-                bad = np.isin(ids, exc.ids)
-                engine[ids[bad]] = True
-                steps[ids[bad]] = j
-                running[ids[bad]] = False
+            start = 0
+            for count, ctrl in parts:
+                now = ~bad
+                ctrl_b[ids[now]] = ctrl[now]
+                try:
+                    if rec is not None:
+                        out = {k: np.ascontiguousarray(v[now, start:start + count])
+                               for k, v in rec.items()}
+                        try:
+                            batch.rollout(count, ids=ids[now], record=tuple(rec), out=out)
+                        finally:
+                            for k in rec:
+                                rec[k][now, start:start + count] = out[k]
+                    else:
+                        batch.step(ids[now], nstep=count)
+                except mujoco.batch.SimulationError as exc:  # an engine error: those stop
+                    hit = np.isin(ids, exc.ids)
+                    bad |= hit
+                    engine[ids[hit]] = True
+                    steps[ids[hit]] = j
+                    running[ids[hit]] = False
+                start += count
             if rec is not None:
                 touched = (rec["ncon"] > 0) & ~bad[:, None]
                 rows = np.flatnonzero(touched.any(axis=1))

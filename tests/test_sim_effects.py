@@ -1,0 +1,70 @@
+"""Simulation effects of a robustness study: control latency and observation noise."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from optimal_control import get_system
+from tracking import Tracker, random_reference
+from tracking.rollout import closed_loop
+
+
+def _manual(model, system, x0, controls, nstep, delay):
+    """The same simulation stepped one physics step at a time: the control decided at period m
+    acts from physics step m * nstep + delay on."""
+    data = mujoco.MjData(model)
+    qpos, qvel = system.mujoco.to_mujoco(x0, np.zeros(system.nu))
+    data.qpos[:], data.qvel[:] = qpos, qvel
+    for k in range(len(controls) * nstep):
+        decided = [m for m in range(len(controls)) if m * nstep + delay <= k]
+        data.ctrl[:] = controls[decided[-1]] if decided else 0.0
+        mujoco.mj_step(model, data)
+    return system.mujoco.from_mujoco(data.qpos.copy(), data.qvel.copy())
+
+
+@pytest.mark.parametrize("name, delay", [("pendulum", 0), ("pendulum", 3), ("pendulum", 13),
+                                         ("quadrotor", 7)])  # obstacles: stepped by rollout
+def test_latency_delays_each_control_by_that_many_physics_steps(name, delay):
+    system = get_system(name)
+    model, nstep, periods = system.model(), 10, 6
+    mid = (np.asarray(system.ocp.u_lower) + np.asarray(system.ocp.u_upper)) / 2
+    controls = np.array([mid * (1 + 0.3 * np.sin(1.3 * j + np.arange(system.nu)))
+                         for j in range(periods)])
+    x0 = system.parameters("validation", 1)
+    if name == "pendulum":
+        controls = np.array([[np.sin(1.3 * j)] for j in range(periods)])
+
+    def control(j, ids, x, warned):
+        return controls[min(j, periods - 1)][None, :], np.ones(len(ids), dtype=bool)
+
+    loop = closed_loop(model, system, x0, np.zeros((1, system.nu)), control,
+                       max_periods=periods, nstep=nstep, delay=delay)
+    np.testing.assert_allclose(loop.final[0], _manual(model, system, x0[0], controls, nstep,
+                                                      delay), rtol=0, atol=1e-12)
+    if delay:  # and the delay is felt
+        undelayed = _manual(model, system, x0[0], controls, nstep, 0)
+        assert np.abs(loop.final[0] - undelayed).max() > 1e-6
+
+
+def test_observation_noise_is_seeded_per_rollout_and_only_seen_by_the_feedback():
+    system = get_system("pendulum")
+    X0, Z = random_reference(system, 8, tf=(1.0, 2.0))
+    nominal = Tracker(system, settle_time=0.5).rollout_batch(X0, Z, workers=1)
+    noisy = Tracker(system, settle_time=0.5, obs_noise=(0.05, 0.1), noise_seed=3)
+    a = noisy.rollout_batch(X0, Z, workers=1)
+    b = noisy.rollout_batch(X0, Z, workers=2, chunk_size=3)  # other chunks, same noise
+    np.testing.assert_array_equal(a.final_state, b.final_state)
+    assert not np.allclose(a.final_state, nominal.final_state)
+    other = Tracker(system, settle_time=0.5, obs_noise=(0.05, 0.1), noise_seed=4)
+    assert not np.allclose(other.rollout_batch(X0, Z, workers=1).final_state, a.final_state)
+    assert noisy.settings()["noise_seed"] == 3 and "latency" not in noisy.settings()
+    zero = Tracker(system, settle_time=0.5, obs_noise=0.0).rollout_batch(X0, Z, workers=1)
+    np.testing.assert_array_equal(zero.final_state, nominal.final_state)
+
+
+def test_bad_effects_are_refused():
+    system = get_system("pendulum")
+    with pytest.raises(ValueError, match="latency"):
+        Tracker(system, latency=-1)
+    with pytest.raises(ValueError, match="obs_noise"):
+        Tracker(system, obs_noise=(-0.1, 0.0))
