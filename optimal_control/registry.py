@@ -209,8 +209,11 @@ def _file_registry() -> Registry:
 
 
 _VARIANT = re.compile(r"^(?P<base>[^\[\]]+)\[(?P<edits>[^\[\]]*)\]$")
-#: The model edits a spec may carry in brackets: ``System.variant``'s keyword arguments.
-VARIANT_EDITS = ("mass_scale", "timestep")
+#: The model edits a spec may carry in brackets: ``System.variant``'s keyword arguments, in the
+#: order a variant's name lists them. Each takes a positive number, except these (>= 0).
+VARIANT_EDITS = ("mass_scale", "damping_scale", "armature_scale", "frictionloss", "gear_scale",
+                 "force_range_scale", "friction_scale", "timestep")
+_NONNEGATIVE_EDITS = ("frictionloss",)
 
 
 def split_spec(spec: str) -> tuple[str, dict[str, float]]:
@@ -232,8 +235,13 @@ def split_spec(spec: str) -> tuple[str, dict[str, float]]:
             number = float(value)
         except ValueError:
             raise TrajmoeError(f"system {spec!r}: {key} needs a number, got {value!r}") from None
-        if not number > 0:
-            raise TrajmoeError(f"system {spec!r}: {key} must be positive, got {value}")
+        if key in _NONNEGATIVE_EDITS:
+            if not (np.isfinite(number) and number >= 0):
+                raise TrajmoeError(f"system {spec!r}: {key} must be a finite number >= 0, "
+                                   f"got {value}")
+        elif not (np.isfinite(number) and number > 0):
+            raise TrajmoeError(f"system {spec!r}: {key} must be a finite positive number, "
+                               f"got {value}")
         edits[key] = number
     return match["base"].strip(), edits
 

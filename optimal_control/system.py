@@ -459,12 +459,48 @@ class System:
                 f"system {self.name!r}: MJCF does not compile: {' '.join(reason)}"
             ) from None
 
-    def variant(self, *, mass_scale: float = 1.0, timestep: float | None = None) -> System:
+    def variant(self, *, mass_scale: float = 1.0, damping_scale: float = 1.0,
+                armature_scale: float = 1.0, frictionloss: float | None = None,
+                gear_scale: float = 1.0, force_range_scale: float = 1.0,
+                friction_scale: float = 1.0, timestep: float | None = None) -> System:
         """A copy whose MJCF is edited with PyMJCF (the planning model stays the same).
 
-        ``mass_scale`` multiplies every mass and inertia; ``timestep`` replaces the physics step.
-        For robustness studies: the controller plans with the nominal model, MuJoCo runs this one.
+        For robustness studies: the controller plans with the nominal model, MuJoCo runs this
+        one. The edits compose; each is checked on the compiled model:
+
+        - ``mass_scale``: every mass and inertia times s;
+        - ``damping_scale``, ``armature_scale``: every joint's damping / armature times s;
+        - ``frictionloss``: this frictionloss (>= 0) on every hinge, slide and ball joint (a free
+          joint takes none);
+        - ``gear_scale``: every actuator's gear times s (for a servo or damper actuator the gear
+          also scales the length or velocity it senses);
+        - ``force_range_scale``: the strength limits times s, about 0: the forcerange of a
+          force-limited actuator, and the ctrlrange of a ctrl-limited actuator whose force is
+          proportional to ctrl (fixed gain, no bias, no activation dynamics: a motor). A servo's
+          ctrlrange is a setpoint range and stays;
+        - ``friction_scale``: every geom's three friction coefficients times s (explicit
+          contact pairs keep theirs);
+        - ``timestep``: replaces the physics step.
+
+        A value set by a default class is edited in the class. The name lists the edits that
+        are not the identity: ``pendulum[damping_scale=2.0,gear_scale=0.5]``.
         """
+        edits = {"mass_scale": mass_scale, "damping_scale": damping_scale,
+                 "armature_scale": armature_scale, "frictionloss": frictionloss,
+                 "gear_scale": gear_scale, "force_range_scale": force_range_scale,
+                 "friction_scale": friction_scale, "timestep": timestep}
+        edits = {k: v for k, v in edits.items() if v != _VARIANT_IDENTITY[k]}
+        for key, value in edits.items():
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                number = math.nan
+            if not (math.isfinite(number) and (number >= 0 if key == "frictionloss" else
+                                               number > 0)):
+                domain = "number >= 0" if key == "frictionloss" else "positive number"
+                raise SystemDefinitionError(
+                    f"system {self.name!r}: variant {key} must be a finite {domain}, "
+                    f"got {value!r}")
         headless_gl()
         from dm_control import mjcf
 
@@ -472,36 +508,29 @@ class System:
             root = mjcf.from_xml_string(self.mjcf)
         else:
             root = mjcf.from_path(os.fspath(self.mjcf))
-        if mass_scale != 1.0:
-            for body in root.find_all("body"):
-                inertial = body.inertial
-                if inertial is not None:
-                    inertial.mass = inertial.mass * mass_scale
-                    if inertial.diaginertia is not None:
-                        inertial.diaginertia = np.asarray(inertial.diaginertia) * mass_scale
-                    if inertial.fullinertia is not None:
-                        inertial.fullinertia = np.asarray(inertial.fullinertia) * mass_scale
-            # geom masses or densities set by default classes are scaled in the classes
-            defaults = [root.default, *root.find_all("default")]
-            classes_set_mass = False
-            for d in defaults:
-                if d.geom is not None and d.geom.mass is not None:
-                    d.geom.mass = d.geom.mass * mass_scale
-                    classes_set_mass = True
-                if d.geom is not None and d.geom.density is not None:
-                    d.geom.density = d.geom.density * mass_scale
-                    classes_set_mass = True
-            for geom in root.find_all("geom"):
-                if geom.mass is not None:
-                    geom.mass = geom.mass * mass_scale
-                elif geom.density is not None or not classes_set_mass:
-                    geom.density = (1000.0 if geom.density is None else geom.density) * mass_scale
-        if timestep is not None:
+        _bind_main_class(root)
+        nominal = self.model()
+        joints = [j for j in root.find_all("joint") if j.tag == "joint"]  # not <freejoint>
+        if "mass_scale" in edits:
+            _scale_masses(root, mass_scale)
+        if "damping_scale" in edits:
+            _scale_attribute(root, joints, ("joint",), "damping", damping_scale, builtin=0.0)
+        if "armature_scale" in edits:
+            _scale_attribute(root, joints, ("joint",), "armature", armature_scale, builtin=0.0)
+        if "frictionloss" in edits:
+            for joint in joints:  # an explicit value overrides any default class
+                joint.frictionloss = frictionloss
+        if "gear_scale" in edits:
+            _scale_attribute(root, root.find_all("actuator"), _ACTUATOR_DEFAULTS, "gear",
+                             gear_scale, builtin=(1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        if "force_range_scale" in edits:
+            _scale_force_ranges(self.name, root, nominal, force_range_scale)
+        if "friction_scale" in edits:
+            _scale_attribute(root, root.find_all("geom"), ("geom",), "friction",
+                             friction_scale, builtin=(1.0, 0.005, 0.0001))
+        if "timestep" in edits:
             root.option.timestep = timestep
-        tag = ",".join(
-            f"{k}={v}" for k, v in (("mass_scale", mass_scale), ("timestep", timestep))
-            if v is not None and not (k == "mass_scale" and v == 1.0)
-        )
+        tag = ",".join(f"{k}={v}" for k, v in edits.items())
         out = dataclasses.replace(
             self, name=f"{self.name}[{tag}]" if tag else self.name,
             mjcf=root.to_xml_string(), _cache={},
@@ -509,14 +538,7 @@ class System:
             dynamics=self.dynamics_function() if isinstance(self.dynamics, MjcfDynamics)
             else self.dynamics,
         )
-        want = self.model().body_mass * mass_scale
-        got = out.model().body_mass
-        if not np.allclose(got, want, rtol=1e-9, atol=0.0):
-            body = int(np.argmax(np.abs(got - want)))
-            raise SystemDefinitionError(
-                f"system {self.name!r}: variant(mass_scale={mass_scale}) could not scale the mass "
-                f"of body {body} ({got[body]:g} instead of {want[body]:g}); give its geoms or "
-                "inertial explicit masses")
+        _check_variant_model(self.name, nominal, out.model(), edits)
         return out
 
     # -- labels and success ------------------------------------------------------------------
@@ -698,6 +720,222 @@ def _json_float(v: float):
 
 def _looks_like_xml(s: str) -> bool:
     return isinstance(s, str) and s.lstrip().startswith("<")
+
+
+#: The identity of each ``System.variant`` edit, in the order a variant's name lists them.
+_VARIANT_IDENTITY = {"mass_scale": 1.0, "damping_scale": 1.0, "armature_scale": 1.0,
+                     "frictionloss": None, "gear_scale": 1.0, "force_range_scale": 1.0,
+                     "friction_scale": 1.0, "timestep": None}
+# the actuator shortcuts through which a default class may set a gear
+_ACTUATOR_DEFAULTS = ("general", "motor", "position", "velocity", "intvelocity", "damper",
+                      "cylinder", "muscle", "adhesion")
+
+
+def _bind_main_class(root) -> None:
+    """PyMJCF writes the main default class as class "/" but keeps a reference to it by name
+    ("main"), which would then name MuJoCo's empty built-in class: bind the references."""
+    stack = [root]
+    while stack:
+        element = stack.pop()
+        for attr in ("dclass", "childclass"):
+            if getattr(element, attr, None) == "main":
+                setattr(element, attr, root.default)
+        stack.extend(element.all_children())
+
+
+def _default_chain(cls) -> list:
+    """A PyMJCF default class and the classes it inherits from, up to the main one."""
+    chain = []
+    while cls is not None and cls.tag == "default":
+        chain.append(cls)
+        cls = cls.parent
+    return chain
+
+
+def _class_chain(element) -> list:
+    """The default classes a PyMJCF element inherits from, nearest first: its class, else the
+    nearest enclosing childclass, else the main class."""
+    cls, node = element.dclass, element.parent
+    while cls is None and node is not None:
+        cls, node = getattr(node, "childclass", None), node.parent
+    if isinstance(cls, str):  # a reference PyMJCF keeps by name
+        cls = None if cls == "main" else element.root.find("default", cls)
+    return _default_chain(cls if cls is not None else element.root.default)
+
+
+def _class_value(cls, tags, attr):
+    for tag in tags:
+        child = getattr(cls, tag, None)
+        value = None if child is None else getattr(child, attr, None)
+        if value is not None:
+            return value
+    return None
+
+
+def _overlay(builtin, values):
+    """The value MuJoCo compiles from ``values`` set farthest first over its built-in default
+    (a short array sets the leading entries only)."""
+    out = np.array(builtin, dtype=float)
+    for v in values:
+        if v is None:
+            continue
+        if out.ndim == 0:
+            out = np.array(v, dtype=float)
+        else:
+            v = np.atleast_1d(np.asarray(v, dtype=float))
+            out[: len(v)] = v
+    return float(out) if out.ndim == 0 else out
+
+
+def _scale_attribute(root, elements, tags, attr, scale, *, builtin) -> None:
+    """Multiply ``attr`` of every element by ``scale``: in each default class that sets it, on
+    each element that sets it, and on an element that inherits MuJoCo's non-zero built-in value
+    (explicitly). A scaled array is written in full (a short one would keep inherited entries)."""
+
+    def resolved(chain_far_first, own):
+        return _overlay(builtin, [*(_class_value(d, tags, attr) for d in chain_far_first), own])
+
+    updates = []  # computed from the unedited values, then written
+    for cls in root.find_all("default"):  # the main class included
+        parents = _default_chain(cls)[1:]
+        for tag in tags:
+            child = getattr(cls, tag, None)
+            own = None if child is None else getattr(child, attr, None)
+            if own is not None:
+                updates.append((child, resolved(parents[::-1], own)))
+    for element in elements:
+        chain = _class_chain(element)
+        own = getattr(element, attr)
+        if own is None and any(_class_value(d, tags, attr) is not None for d in chain):
+            continue  # scaled in its class
+        value = resolved(chain[::-1], own)
+        if own is not None or np.any(value != 0):
+            updates.append((element, value))
+    for target, value in updates:
+        setattr(target, attr, value * scale)
+
+
+def _scale_masses(root, scale) -> None:
+    for body in root.find_all("body"):
+        inertial = body.inertial
+        if inertial is not None:
+            inertial.mass = inertial.mass * scale
+            if inertial.diaginertia is not None:
+                inertial.diaginertia = np.asarray(inertial.diaginertia) * scale
+            if inertial.fullinertia is not None:
+                inertial.fullinertia = np.asarray(inertial.fullinertia) * scale
+    # geom masses or densities set by default classes are scaled in the classes (each once:
+    # find_all lists the main class too)
+    classes_set_mass = False
+    for d in root.find_all("default"):
+        if d.geom is not None and d.geom.mass is not None:
+            d.geom.mass = d.geom.mass * scale
+            classes_set_mass = True
+        if d.geom is not None and d.geom.density is not None:
+            d.geom.density = d.geom.density * scale
+            classes_set_mass = True
+    for geom in root.find_all("geom"):
+        if geom.mass is not None:
+            geom.mass = geom.mass * scale
+        elif geom.density is not None or not classes_set_mass:
+            geom.density = (1000.0 if geom.density is None else geom.density) * scale
+
+
+def _force_follows_ctrl(model, i: int) -> bool:
+    """Actuator i's force is gain * ctrl: fixed gain, no bias, no activation dynamics."""
+    import mujoco
+
+    return (model.actuator_gaintype[i] == mujoco.mjtGain.mjGAIN_FIXED
+            and model.actuator_biastype[i] == mujoco.mjtBias.mjBIAS_NONE
+            and model.actuator_dyntype[i] == mujoco.mjtDyn.mjDYN_NONE)
+
+
+def _strength_limits(model) -> tuple[Array, Array]:
+    """(ctrlrange scaled, forcerange scaled) masks over the actuators for force_range_scale."""
+    ctrl = np.array([bool(model.actuator_ctrllimited[i]) and _force_follows_ctrl(model, i)
+                     for i in range(model.nu)], dtype=bool)
+    return ctrl, model.actuator_forcelimited.astype(bool)
+
+
+def _scale_force_ranges(name: str, root, nominal, scale) -> None:
+    """Explicit ranges from the compiled nominal model: a class may hold the ctrlrange of a
+    motor and of a servo alike, and only the motor's is a strength limit."""
+    actuators = root.find_all("actuator")
+    if len(actuators) != nominal.nu or any(
+            a.name is not None and not nominal.actuator(i).name.endswith(a.name)
+            for i, a in enumerate(actuators)):
+        raise SystemDefinitionError(
+            f"system {name!r}: variant(force_range_scale) cannot match the MJCF's actuators to "
+            "the compiled ones")
+    ctrl, force = _strength_limits(nominal)
+    if not (ctrl.any() or force.any()):
+        raise SystemDefinitionError(
+            f"system {name!r}: variant(force_range_scale) has no strength limit to scale: no "
+            "actuator has a forcerange, nor a ctrlrange on a force proportional to ctrl")
+    for i, actuator in enumerate(actuators):
+        if ctrl[i]:
+            actuator.ctrlrange = nominal.actuator_ctrlrange[i] * scale
+        if force[i]:
+            actuator.forcerange = nominal.actuator_forcerange[i] * scale
+
+
+def _check_variant_model(name: str, nominal, model, edits: dict) -> None:
+    """The compiled variant changed as each edit states; else SystemDefinitionError naming the
+    element PyMJCF could not edit."""
+
+    def label(kind, i: int) -> str:
+        element = {"body": model.body, "joint": model.joint, "actuator": model.actuator,
+                   "geom": model.geom}[kind](i)
+        return f"{kind} {element.name!r}" if element.name else f"{kind} #{i}"
+
+    def expect(key, what, got, want, kind, owner=None, hint=""):
+        bad = ~np.isclose(got, want, rtol=1e-9, atol=0.0)
+        if bad.ndim > 1:
+            bad = bad.any(axis=tuple(range(1, bad.ndim)))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise SystemDefinitionError(
+                f"system {name!r}: variant({key}={edits[key]}) could not set the {what} of "
+                f"{label(kind, i if owner is None else int(owner[i]))} "
+                f"({np.round(got[i], 12).tolist()} instead of {np.round(want[i], 12).tolist()})"
+                f"{hint}")
+
+    if "mass_scale" in edits:
+        expect("mass_scale", "mass", model.body_mass, nominal.body_mass * edits["mass_scale"],
+               "body", hint="; give its geoms or inertial explicit masses")
+    for key, attr in (("damping_scale", "damping"), ("armature_scale", "armature")):
+        if key in edits:
+            expect(key, attr, getattr(model, f"dof_{attr}"),
+                   getattr(nominal, f"dof_{attr}") * edits[key], "joint", nominal.dof_jntid)
+    if "frictionloss" in edits:
+        import mujoco
+
+        free = nominal.jnt_type[nominal.dof_jntid] == mujoco.mjtJoint.mjJNT_FREE
+        if edits["frictionloss"] > 0 and free.all():
+            raise SystemDefinitionError(
+                f"system {name!r}: variant(frictionloss) has no hinge, slide or ball joint to "
+                "set it on (a free joint takes none)")
+        want = np.where(free, nominal.dof_frictionloss, edits["frictionloss"])
+        expect("frictionloss", "frictionloss", model.dof_frictionloss, want, "joint",
+               nominal.dof_jntid)
+    if "gear_scale" in edits:
+        expect("gear_scale", "gear", model.actuator_gear,
+               nominal.actuator_gear * edits["gear_scale"], "actuator")
+    if "force_range_scale" in edits:
+        ctrl, force = _strength_limits(nominal)
+        s = edits["force_range_scale"]
+        expect("force_range_scale", "ctrlrange", model.actuator_ctrlrange,
+               np.where(ctrl[:, None], s, 1.0) * nominal.actuator_ctrlrange, "actuator")
+        expect("force_range_scale", "forcerange", model.actuator_forcerange,
+               np.where(force[:, None], s, 1.0) * nominal.actuator_forcerange, "actuator")
+    if "friction_scale" in edits:
+        expect("friction_scale", "friction", model.geom_friction,
+               nominal.geom_friction * edits["friction_scale"], "geom",
+               hint="; give it all three friction coefficients")
+    if "timestep" in edits and model.opt.timestep != edits["timestep"]:
+        raise SystemDefinitionError(
+            f"system {name!r}: variant(timestep={edits['timestep']}) compiled a timestep of "
+            f"{model.opt.timestep}")
 
 
 def _check_derived_dynamics(s: System, fail) -> None:
