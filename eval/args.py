@@ -27,6 +27,13 @@ positive_int = _number(int, lambda v: v >= 1, "a positive integer")
 seed = _number(int, lambda v: 0 <= v < 2**32, "an integer in [0, 2**32)")
 positive_float = _number(float, lambda v: v > 0, "a positive number")
 nonnegative_float = _number(float, lambda v: v >= 0, "a number >= 0")
+nonnegative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
+
+
+def float_list(text: str) -> float | tuple[float, ...]:
+    """Comma-separated numbers >= 0 (``0.01`` or ``0.01,0.05``)."""
+    values = tuple(nonnegative_float(t) for t in text.split(","))
+    return values[0] if len(values) == 1 else values
 
 
 def class_list(text: str) -> tuple[int, ...]:

@@ -50,6 +50,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="Hz [the system's tracking settings]")
     p.add_argument("--settle-time", type=args_.nonnegative_float,
                    help="s after tf [the system's tracking settings]")
+    p.add_argument("--physics", metavar="SPEC",
+                   help="simulate this variant of the dataset's system instead, e.g. "
+                   "'NAME[mass_scale=1.25,damping_scale=2]' (the controller keeps planning "
+                   "with the nominal model) [the system itself]")
+    p.add_argument("--latency", type=args_.nonnegative_int, metavar="STEPS",
+                   help="control latency in physics steps [the system's tracking settings, 0]")
+    p.add_argument("--obs-noise", type=args_.float_list, metavar="STD[,STD...]",
+                   help="std of the noise on the state the feedback sees, one for all states "
+                   "or one per state [none]")
+    p.add_argument("--noise-seed", type=args_.seed, help="seed of that noise [0]")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_evaluate)
 
@@ -162,10 +172,15 @@ def cmd_evaluate(args) -> int:
         raise TrajmoeError(
             f"model {args.model} maps {model.n_features_in_} -> {model.n_outputs_} but "
             f"{system.name} needs {system.nx} -> {system.trajectory_dim}")
-    flags = {"control_rate": args.control_rate, "settle_time": args.settle_time}
+    flags = {"control_rate": args.control_rate, "settle_time": args.settle_time,
+             "latency": args.latency, "obs_noise": args.obs_noise, "noise_seed": args.noise_seed}
     settings = dataclasses.replace(system.tracking,
                                    **{k: v for k, v in flags.items() if v is not None})
-    tracker = make_tracker(system, settings)
+    physics = None if args.physics is None else _variant_model(args.physics, system)
+    try:
+        tracker = make_tracker(system, settings, model=physics)
+    except ValueError as exc:  # e.g. one noise value per state expected
+        raise TrajmoeError(str(exc)) from None
     conv = val.converged
     key = {"validation": val.manifest_hash}
     cache = out / "rollouts"
@@ -200,6 +215,17 @@ def cmd_publish(args) -> int:
     page = publish(args.run, args.to, args.name)
     print(f"wrote {page} (figures and data in {page.with_suffix('')})")
     return 0
+
+
+def _variant_model(spec: str, system):
+    """The compiled MuJoCo model of ``spec``, a variant of ``system`` (TrajmoeError else)."""
+    from optimal_control.registry import get_system, split_spec
+
+    base = get_system(split_spec(spec)[0])
+    if base.name != system.name:
+        raise TrajmoeError(f"--physics {spec!r} is a variant of {base.name!r}, but the data is "
+                           f"of {system.name!r}; write {system.name}[edits]")
+    return get_system(spec).model()
 
 
 def cmd_view(args) -> int:

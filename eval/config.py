@@ -219,13 +219,15 @@ class ExperimentConfig:
         return make_tracker(system, self.tracking_settings(system))
 
 
-def make_tracker(system, settings):
-    """``Tracker(system, ...)`` with every TrackingSettings field the Tracker takes."""
+def make_tracker(system, settings, model=None):
+    """``Tracker(system, ...)`` with every TrackingSettings field the Tracker takes (``model``:
+    an MjModel to simulate instead of the system's own)."""
     from tracking import Tracker
 
     accepted = inspect.signature(Tracker).parameters
-    return Tracker(system, **{f.name: getattr(settings, f.name)
-                              for f in dataclasses.fields(settings) if f.name in accepted})
+    return Tracker(system, model=model, **{f.name: getattr(settings, f.name)
+                                           for f in dataclasses.fields(settings)
+                                           if f.name in accepted})
 
 
 def config_path(name_or_path: str | Path) -> Path:

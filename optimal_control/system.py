@@ -228,7 +228,8 @@ class Validation:
 @dataclass(frozen=True)
 class TrackingSettings:
     """The TVLQR tracker's defaults for this system (``tracking.rollout.Tracker``): the one
-    place they live. ``Q``, ``R``, ``Qf`` None: ``tracking.rollout.default_weights``."""
+    place they live. ``Q``, ``R``, ``Qf`` None: ``tracking.rollout.default_weights``;
+    ``latency``, ``obs_noise`` (none by default): simulation effects of a robustness study."""
 
     control_rate: float = 50.0
     settle_time: float = 2.0
@@ -238,6 +239,9 @@ class TrackingSettings:
     interpolation: str = "hermite"
     substeps: int = 2
     divergence_limit: float = 1e3
+    latency: int = 0
+    obs_noise: Any = None
+    noise_seed: int = 0
 
 
 @dataclass(frozen=True)

@@ -49,6 +49,21 @@ def test_train_then_evaluate_through_the_cli(small_data, cli, tmp_path):
     # a second train into the same directory needs --overwrite, with one clear line
     res = cli("train", "--data", root / "train", "--out", model)
     assert res.returncode == 2 and "--overwrite" in res.stderr
+    # the same model in other physics: a variant, latency and noise, its own rollouts
+    res = cli("evaluate", "--model", model, "--data", root / "val", "--json", "--out",
+              tmp_path / "heavy", "--physics", "pendulum[mass_scale=1.5]", "--latency", "5",
+              "--obs-noise", "0.01", "--noise-seed", "2")
+    assert res.returncode == 0, res.stderr
+    heavy = json.loads(res.stdout)
+    assert heavy["tracker"]["model"] != out["tracker"]["model"]
+    assert heavy["tracker"]["latency"] == 5 and heavy["tracker"]["obs_noise"] == [0.01, 0.01]
+    assert heavy["oracle_success"] < N  # the exact plans, tracked in heavier physics
+    for flags, needle in ((("--physics", "vehicle[mass_scale=2]"), "is a variant of 'vehicle'"),
+                          (("--obs-noise", "0.1,0.1,0.1"), "obs_noise")):
+        res = cli("evaluate", "--model", model, "--data", root / "val", "--out",
+                  tmp_path / "bad", *flags)
+        assert res.returncode == 2 and needle in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
 
 
 def test_bad_inputs_are_one_line_exit_2(small_data, cli, tmp_path):
@@ -440,3 +455,14 @@ def test_cached_rollouts_are_bound_to_the_mujoco_model_that_made_them(tmp_path):
     assert not np.allclose(a.rollouts.final_state, b.rollouts.final_state)
     again = evaluate(Oracle(Z), X0, heavy, cache=cache, key={"model": "oracle"}, workers=1)
     np.testing.assert_array_equal(again.rollouts.final_state, b.rollouts.final_state)
+
+
+def test_a_config_sets_the_simulation_effects_in_tracking(tmp_path):
+    from optimal_control import get_system
+
+    path = tmp_path / "effects.toml"
+    path.write_text('system = "pendulum"\n[tracking]\nlatency = 4\nobs_noise = [0.01, 0.02]\n'
+                    '[[models]]\nid = "snn"\nmodel = "snn"\n')
+    tracker = ExperimentConfig.load(path).tracker(get_system("pendulum"))
+    assert tracker.latency == 4 and tracker.obs_noise.tolist() == [0.01, 0.02]
+    assert tracker.settings()["latency"] == 4

@@ -190,7 +190,7 @@ class Tracker:
                  settle_time: float | None = None, Q=None, R=None, Qf=None,
                  interpolation: str | None = None, substeps: int | None = None,
                  divergence_limit: float | None = None, max_tf: float | None = None, model=None,
-                 latency: int = 0, obs_noise=None, noise_seed: int = 0):
+                 latency: int | None = None, obs_noise=None, noise_seed: int | None = None):
         # arguments left None take the system's defaults (``system.tracking``)
         d = system.tracking
         control_rate = d.control_rate if control_rate is None else control_rate
@@ -201,6 +201,9 @@ class Tracker:
         interpolation = d.interpolation if interpolation is None else interpolation
         substeps = d.substeps if substeps is None else substeps
         divergence_limit = d.divergence_limit if divergence_limit is None else divergence_limit
+        latency = d.latency if latency is None else latency
+        obs_noise = d.obs_noise if obs_noise is None else obs_noise
+        noise_seed = d.noise_seed if noise_seed is None else noise_seed
         if not control_rate > 0:
             raise ValueError(f"control_rate must be positive, got {control_rate!r}")
         if not settle_time >= 0:
@@ -225,8 +228,11 @@ class Tracker:
             raise ValueError(f"latency must be a whole number of physics steps >= 0, got "
                              f"{latency!r}")
         self.latency = int(latency)
-        noise = np.zeros(system.nx) if obs_noise is None else np.broadcast_to(
-            np.asarray(obs_noise, dtype=float), (system.nx,)).copy()
+        noise = np.zeros(system.nx) if obs_noise is None else np.asarray(obs_noise, dtype=float)
+        if noise.size not in (1, system.nx):
+            raise ValueError(f"obs_noise needs one value or one per state ({system.nx} for "
+                             f"{system.name}), got {noise.size}")
+        noise = np.broadcast_to(noise.ravel(), (system.nx,)).copy()
         if not (np.isfinite(noise).all() and (noise >= 0).all()):
             raise ValueError(f"obs_noise must be >= 0 per state, got {obs_noise!r}")
         self.obs_noise, self.noise_seed = noise, int(noise_seed)
