@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from optimal_control.system import System
+from optimal_control.system import System, model_fingerprint
 from tracking.lqr import PlanningModel, riccati
 from tracking.reference import (
     ABSURD,
@@ -212,6 +212,7 @@ class Tracker:
             raise ValueError(f"interpolation must be 'hermite' or 'linear', got {interpolation!r}")
         self.system = system
         self.model = _fast_model(system.model() if model is None else copy.copy(model))
+        self.model_fingerprint = model_fingerprint(self.model)  # the model is never replaced
         self.timestep = float(self.model.opt.timestep)
         self.physics_per_control = max(1, int(round(1.0 / (control_rate * self.timestep))))
         self.control_period = self.physics_per_control * self.timestep
@@ -244,10 +245,8 @@ class Tracker:
         """What the rollouts depend on besides the states and the references: the controller's
         settings and (``model``) the fingerprint of the MuJoCo model simulated, so that results
         cached for one model variant are never handed to another."""
-        from optimal_control.system import model_fingerprint
-
         return {
-            "model": model_fingerprint(self.model),
+            "model": self.model_fingerprint,
             "control_period": self.control_period, "physics_timestep": self.timestep,
             "settle_time": self.settle_time, "interpolation": self.interpolation,
             "substeps": self.substeps, "divergence_limit": self.divergence_limit,
@@ -389,8 +388,7 @@ class Tracker:
         if len(rows) == 0:
             return np.zeros((0, periods, self.system.nx))
         return np.stack([np.random.default_rng(np.random.SeedSequence([self.noise_seed, int(i)]))
-                         .normal(size=(periods, self.system.nx)) for i in rows]).reshape(
-            len(rows), periods, self.system.nx) * self.obs_noise
+                         .normal(size=(periods, self.system.nx)) for i in rows]) * self.obs_noise
 
     def _run_chunk(self, X0, Z, workers, record, rows) -> RolloutResults:
         s = self.system
@@ -577,12 +575,10 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
             ids = ids[go]
             history[ids, j % (lag + 2)] = mp.ctrl(x[go], u)
 
-            # (physics steps, controls) of this period: the controls decided at period j - lag,
-            # after `split` steps of the ones before (zero before the first period)
-            held = [history[ids, k % (lag + 2)] if k >= 0 else np.zeros((len(ids), model.nu))
-                    for k in (j - lag - 1, j - lag)]
-            parts = [(split, held[0])] if split else []
-            parts.append((nstep - split, held[1]))
+            # (physics steps, period whose controls act) of this period: those decided at
+            # period j - lag, after `split` steps of the ones before (zero before the first)
+            parts = [(split, j - lag - 1)] if split else []
+            parts.append((nstep - split, j - lag))
             bad = np.zeros(len(ids), dtype=bool)
             rec = None
             if system.obstacle_geoms:  # buffers of ours survive an engine error in the call
@@ -590,11 +586,13 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
                        "qpos": np.zeros((len(ids), nstep, model.nq)),
                        "qvel": np.zeros((len(ids), nstep, model.nv))}
             start = 0
-            for count, ctrl in parts:
+            for count, period in parts:
                 now = ~bad
-                ctrl_b[ids[now]] = ctrl[now]
+                ctrl_b[ids[now]] = history[ids[now], period % (lag + 2)] if period >= 0 else 0.0
                 try:
-                    if rec is not None:
+                    if rec is not None and count == nstep:  # the whole period at once
+                        batch.rollout(count, ids=ids, record=tuple(rec), out=rec)
+                    elif rec is not None:
                         out = {k: np.ascontiguousarray(v[now, start:start + count])
                                for k, v in rec.items()}
                         try:
