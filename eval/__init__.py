@@ -9,6 +9,8 @@ pays only for what it runs):
   (``trajmoe reproduce``; the module ``eval.reproduce`` keeps that name);
 - ``evaluate(source, states, tracker)`` -> ``Evaluation``: the one evaluation path, for a fitted
   estimator, an ``Oracle`` (exact solutions) or a policy;
+- ``run_robustness(cfg, out)``: the robustness study of a config's ``[robustness]`` table
+  (``trajmoe robustness``);
 - the PPO baseline: ``reproduce_rl(out)``, ``evaluate_run(run_dir)`` (more in ``eval.rl``).
 """
 
@@ -28,6 +30,7 @@ _LAZY = {
     "experiment_names": ("eval.reproduce", "experiment_names"),
     "reproduce_experiment": ("eval.reproduce", "reproduce"),
     "run_config": ("eval.reproduce", "run_config"),
+    "run_robustness": ("eval.robustness", "run_robustness"),
     "evaluate_run": ("eval.rl", "evaluate_run"),
     "reproduce_rl": ("eval.rl", "reproduce_rl"),
 }

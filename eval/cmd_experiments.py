@@ -1,4 +1,4 @@
-"""``trajmoe run``, ``evaluate``, ``reproduce``, ``publish`` and ``view``."""
+"""``trajmoe run``, ``robustness``, ``evaluate``, ``reproduce``, ``publish`` and ``view``."""
 
 from __future__ import annotations
 
@@ -30,6 +30,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=args_.positive_int, help="processes/threads [the config's]")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser(
+        "robustness",
+        help="how an experiment's models fare when the physics differs from the planner's",
+        description="The robustness study of an experiment config's [robustness] table: the "
+        "oracle and the config's models, from its validation states, tracked by TVLQR planned "
+        "with the nominal model in physics perturbed one family at a time (masses, actuator "
+        "strength, latency, observation noise, pushes, ...), in the splits nominal (the "
+        "experiment's own rollouts), in-range and extreme. Writes robustness.md/.json, "
+        "robustness_curves.png and an .rrd of failures into OUT/robustness; the datasets, "
+        "models and rollouts are cached in OUT as `trajmoe run` caches them.",
+    )
+    p.add_argument("config", help="experiment config (TOML path, or a shipped config's name)")
+    p.add_argument("--out", type=Path, help="the experiment's output directory "
+                   "[runs/<config name>]")
+    p.add_argument("--workers", type=args_.positive_int, help="processes/threads [the config's]")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_robustness)
 
     p = sub.add_parser(
         "evaluate",
@@ -119,6 +137,21 @@ def cmd_run(args) -> int:
     check_config(cfg, get_system(cfg.system))
     out = args_.writable_dir(args.out or Path("runs") / args.config.stem, "--out")
     run_experiment(cfg, out, quiet=args.quiet)
+    return 0
+
+
+def cmd_robustness(args) -> int:
+    from eval.config import ExperimentConfig
+    from eval.experiment import check_config
+    from eval.robustness import run_robustness, study_families
+    from optimal_control.registry import get_system
+
+    cfg = ExperimentConfig.load(args.config, workers=args.workers)
+    system = get_system(cfg.system)
+    check_config(cfg, system)
+    study_families(cfg, system)  # every family checked before --out is made
+    out = args_.writable_dir(args.out or Path("runs") / Path(args.config).stem, "--out")
+    run_robustness(cfg, out, quiet=args.quiet)
     return 0
 
 

@@ -13,6 +13,8 @@ Layout (every table optional except ``system`` and ``[[models]]``)::
     [rerun]     successes_logged, failures_logged   (per model)
     [report]    name (file stem of the table), title
     [rl]        regions, steps, n_envs: a PPO row per region (the deep-RL baseline)
+    [robustness] families, models, grid, draws, ranges, failures_logged, states:
+                the robustness study (``trajmoe robustness``)
     [defaults.snn], [defaults.moe]   estimator parameters shared by the rows of that kind
     [[models]]  id, model ("snn" | "moe"), paper = {...}, labels (custom MoE: a labeling of the
                 system), k (MoE: experts), and any parameter of the estimator (``get_params()``)
@@ -148,6 +150,41 @@ class RLSettings:
 
 
 @dataclass(frozen=True)
+class RobustnessSettings:
+    """[robustness]: the robustness study of ``trajmoe robustness`` (the experiment's models
+    and validation states, tracked in physics that differs from the planner's model).
+
+    Each family is perturbed alone, in two splits beside the nominal one: ``in_range`` and
+    ``extreme`` (the values of the family's extreme range outside its in-range one). A split
+    has ``grid + draws`` values; the validation states are dealt among them (a seeded
+    permutation), so each split tracks every state once, each under one value.
+
+    Args:
+        families: Perturbation families, each studied alone (``tracking.perturbations``:
+            mass, damping, armature, frictionloss, gear, force_range, friction, timestep,
+            latency, obs_noise, wind, push; or one of the system's ``model_edits``).
+        models: Ids of the ``[[models]]`` rows studied; default every row. The oracle (the
+            exact solutions, tracked) is always studied.
+        grid: Values per split at the centres of equal parts of its range.
+        draws: Seeded uniform random values per split, after the grid's.
+        ranges: Per family, ``{ in_range = [lo, hi], extreme = [lo, hi] }`` replacing its
+            default ranges (needed for frictionloss, wind and push, which have none).
+        failures_logged: Failed perturbed rollouts logged to the study's ``.rrd`` per model (a
+            seeded selection).
+        states: Validation states studied, a seeded subset (their nominal outcomes are the
+            experiment's rollouts of those states); default all.
+    """
+
+    families: tuple[str, ...] = ("mass", "gear", "force_range", "latency", "obs_noise")
+    models: tuple[str, ...] = ()
+    grid: int = 4
+    draws: int = 4
+    ranges: dict[str, Any] = field(default_factory=dict)
+    failures_logged: int = 20
+    states: int | None = None
+
+
+@dataclass(frozen=True)
 class ModelSpec:
     id: str
     model: str  # "snn" | "moe"
@@ -180,6 +217,7 @@ class ExperimentConfig:
         rerun: The ``[rerun]`` table.
         report: The ``[report]`` table.
         rl: The ``[rl]`` table (no PPO rows without it).
+        robustness: The ``[robustness]`` table (``trajmoe robustness`` needs it).
     """
 
     system: str
@@ -191,6 +229,7 @@ class ExperimentConfig:
     rerun: RerunSettings = RerunSettings()
     report: ReportSettings = ReportSettings()
     rl: RLSettings | None = None
+    robustness: RobustnessSettings | None = None
     source: str = ""
 
     @classmethod
@@ -331,7 +370,8 @@ def parse(raw: dict, source: str) -> ExperimentConfig:
         data=_data_section(raw, source), tracking=dict(tracking),
         rerun=_section(RerunSettings, raw, "rerun", source),
         report=_section(ReportSettings, raw, "report", source),
-        rl=_rl_section(raw, source), source=source)
+        rl=_rl_section(raw, source),
+        robustness=_robustness_section(raw, source, seen), source=source)
 
 
 def _data_section(raw: dict, source: str) -> DataSettings:
@@ -357,3 +397,54 @@ def _rl_section(raw: dict, source: str) -> RLSettings | None:
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise TrajmoeError(f"{source}: [rl] {key} must be a positive integer, got {value!r}")
     return RLSettings(tuple(rl.regions), rl.steps, rl.n_envs)
+
+
+def _robustness_section(raw: dict, source: str, model_ids: set[str]) -> RobustnessSettings | None:
+    """[robustness], its families, ranges and models checked before anything runs."""
+    from tracking.perturbations import FAMILIES, check_ranges, family
+
+    if "robustness" not in raw:
+        return None
+    r = _section(RobustnessSettings, raw, "robustness", source)
+    where = f"{source}: [robustness]"
+    for key in ("families", "models"):
+        value = getattr(r, key)
+        if not (isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)):
+            raise TrajmoeError(f"{where} {key} must be a list of names, got {value!r}")
+    if not r.families:
+        raise TrajmoeError(f"{where} families is empty (known: {', '.join(FAMILIES)})")
+    for key in ("grid", "draws", "failures_logged"):
+        value = getattr(r, key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise TrajmoeError(f"{where} {key} must be an integer >= 0, got {value!r}")
+    if r.states is not None and (not isinstance(r.states, int) or isinstance(r.states, bool)
+                                 or r.states < 1):
+        raise TrajmoeError(f"{where} states must be a positive integer, got {r.states!r}")
+    if r.grid + r.draws < 1:
+        raise TrajmoeError(f"{where} needs grid + draws >= 1 values per split")
+    if not isinstance(r.ranges, dict):
+        raise TrajmoeError(f"{where} ranges must be a table of families")
+    try:
+        for name in r.ranges:
+            if name not in r.families:
+                raise TrajmoeError(f"{source}: [robustness.ranges] {name}: not one of the "
+                                   f"families studied ({', '.join(r.families)})")
+        for name in r.families:
+            given = r.ranges.get(name, {})
+            if name not in FAMILIES:  # a system's own edit: checked with the system
+                check_keys(given, ("in_range", "extreme"), f"[robustness.ranges] {name}", source)
+                continue
+            fam = family(name)
+            check_keys(given, ("in_range", "extreme"), f"[robustness.ranges] {name}", source)
+            check_ranges(fam, given.get("in_range", fam.in_range),
+                         given.get("extreme", fam.extreme))
+    except TrajmoeError as exc:
+        raise TrajmoeError(str(exc) if str(exc).startswith(source) else f"{where}: {exc}") \
+            from None
+    for mid in r.models:
+        if mid not in model_ids:
+            raise TrajmoeError(f"{where} models: no [[models]] row {mid!r} (rows: "
+                               f"{', '.join(sorted(model_ids))})")
+    if len(set(r.families)) != len(r.families):
+        raise TrajmoeError(f"{where} families lists a family twice")
+    return dataclasses.replace(r, families=tuple(r.families), models=tuple(r.models))

@@ -109,7 +109,7 @@ def missing_docs() -> list[str]:
 
     missing = []
     for cls in (C.ExperimentConfig, C.DataSettings, C.RerunSettings, C.ReportSettings,
-                C.RLSettings):
+                C.RLSettings, C.RobustnessSettings):
         docs = docstring_args(cls)
         missing += [f"{cls.__name__}.{f.name}" for f in dataclasses.fields(cls)
                     if f.name != "source" and f.name not in docs]
@@ -121,6 +121,25 @@ def missing_docs() -> list[str]:
         missing += [f"{est.__name__}.{k}" for k in C.estimator_params(est.__name__.lower())
                     if k not in docs]
     return missing
+
+
+def _families() -> list[str]:
+    """The perturbation families (``tracking.perturbations.FAMILIES``) as a table."""
+    from tracking.perturbations import FAMILIES
+
+    def rng(pair):
+        return "none: give one" if pair is None else f"`[{pair[0]:g}, {pair[1]:g}]`"
+
+    lines = ["### Perturbation families", "",
+             "A model edit changes the MJCF that MuJoCo runs (`System.variant`); an effect is "
+             "the tracker's (`tracking.Tracker`). The controller plans with the nominal model "
+             "in both.", "",
+             "| family | kind | perturbs | unit | nominal | in_range | extreme |",
+             "|---|---|---|---|---|---|---|"]
+    for f in FAMILIES.values():
+        lines.append(f"| `{f.name}` | {f.kind} | {_cell(f.description)} | {f.unit} | "
+                     f"`{f.nominal:g}` | {rng(f.in_range)} | {rng(f.extreme)} |")
+    return [*lines, ""]
 
 
 def reference() -> str:
@@ -175,6 +194,8 @@ def reference() -> str:
     lines += _section(C.RerunSettings, "`[rerun]`")
     lines += _section(C.ReportSettings, "`[report]`")
     lines += _section(C.RLSettings, "`[rl]`")
+    lines += _section(C.RobustnessSettings, "`[robustness]`")
+    lines += _families()
     lines += ["## `[[models]]`: one row of the table each", "",
               "Keys of the experiment, then any parameter of the row's estimator. "
               "`[defaults.snn]` and `[defaults.moe]` take the estimator parameters shared by "

@@ -235,33 +235,12 @@ def _ppo_row(cfg: ExperimentConfig, system: System, region: str, val, tracker, o
     }
 
 
-def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
-                   command: str | None = None) -> ExperimentResult:
-    """Datasets -> the config's models -> validation rollouts (and the oracle's) -> the table
-    (``<report name>.md/.json``), figures and an .rrd of every failure plus a sample of
-    successes. Stages already done are reused. The report opens with the date, the commit, the
-    ``command`` (default: this process's command line), the machine and the wall time."""
-    from tqdm import tqdm
-
-    from eval import provenance
-    from eval.report import (
-        experiment_notes,
-        figure_lines,
-        format_table,
-        stage_table,
-        write_stages,
-        write_table,
-    )
+def experiment_datasets(cfg: ExperimentConfig, system: System, out: Path, clock: StageClock,
+                        quiet: bool):
+    """``(train, validation, reused)``: the experiment's datasets in ``out/data``, generated
+    or resumed (each stage timed by ``clock``); ``reused`` names those an earlier run made."""
     from optimal_control.generate import generate
-    from tracking import log_rollouts
 
-    t_start, started = time.perf_counter(), provenance.utc_now()
-    system = get_system(cfg.system)
-    check_config(cfg, system)
-    tracker = cfg.tracker(system)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    clock = StageClock(quiet)
     reused = [what for what, d in (("training set", "train"), ("validation set", "validation"))
               if (out / "data" / d / "manifest.json").is_file()]
     # each dataset's row also gets what making it took (perhaps in an earlier run)
@@ -275,22 +254,62 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
                        n=cfg.data.validation_n, seed=cfg.seed, workers=cfg.workers,
                        settings=cfg.data.generator("validation"), progress=not quiet)
         row["generated_wall_s"] = val.manifest.get("wall_time_s")
+    return train, val, reused
+
+
+def experiment_rollouts(cfg: ExperimentConfig, out: Path, val, tracker, name: str, source,
+                        states: np.ndarray, key: dict, *, quiet: bool = False) -> Evaluation:
+    """The rollouts of ``source`` (``name``: the oracle or a model row) from ``states`` in the
+    experiment's tracker, cached in ``out/rollouts/<name>.npz``: what the experiment's table
+    counts (a robustness study's nominal split reads the same cache)."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(states), desc=f"rollouts {name}", unit="rollout", disable=quiet,
+               leave=False)
+
+    def tick(k):
+        bar.update(k - bar.n)
+
+    try:
+        return evaluate(source, states, tracker, exact=val.Z, exact_mask=val.converged,
+                        cache=out / "rollouts" / f"{name}.npz",
+                        key={"validation": val.manifest_hash, **key},
+                        workers=cfg.workers, progress=tick)
+    finally:
+        bar.close()
+
+
+def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
+                   command: str | None = None) -> ExperimentResult:
+    """Datasets -> the config's models -> validation rollouts (and the oracle's) -> the table
+    (``<report name>.md/.json``), figures and an .rrd of every failure plus a sample of
+    successes. Stages already done are reused. The report opens with the date, the commit, the
+    ``command`` (default: this process's command line), the machine and the wall time."""
+
+    from eval import provenance
+    from eval.report import (
+        experiment_notes,
+        figure_lines,
+        format_table,
+        stage_table,
+        write_stages,
+        write_table,
+    )
+    from tracking import log_rollouts
+
+    t_start, started = time.perf_counter(), provenance.utc_now()
+    system = get_system(cfg.system)
+    check_config(cfg, system)
+    tracker = cfg.tracker(system)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    clock = StageClock(quiet)
+    train, val, reused = experiment_datasets(cfg, system, out, clock, quiet)
     conv = val.converged
 
     def rollouts(name: str, source, states, key: dict) -> Evaluation:
-        bar = tqdm(total=len(states), desc=f"rollouts {name}", unit="rollout", disable=quiet,
-                   leave=False)
-
-        def tick(k):
-            bar.update(k - bar.n)
-
-        try:
-            return evaluate(source, states, tracker, exact=val.Z, exact_mask=conv,
-                            cache=out / "rollouts" / f"{name}.npz",
-                            key={"validation": val.manifest_hash, **key},
-                            workers=cfg.workers, progress=tick)
-        finally:
-            bar.close()
+        return experiment_rollouts(cfg, out, val, tracker, name, source, states, key,
+                                   quiet=quiet)
 
     with clock("rollouts oracle",
                f"oracle: tracking the {int(conv.sum())} exact solutions"):

@@ -258,3 +258,34 @@ def _path_figures(cfg, system, train, val, models: dict, out: Path, xlabel: str,
         val.P[solved][:, [i, j]], classes, out / "fig_predicted_class.png", xlabel=xlabel,
         ylabel=ylabel, class_name=spec.class_name))
     return files
+
+
+def robustness_curves(report: dict, studies, path: Path, system_name: str) -> Path:
+    """Success against each family's value, one panel per family, one line per source (the
+    oracle dashed black), the in-range values shaded."""
+    n = len(studies)
+    cols = min(n, 3)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+    for ax, st in zip(axes.ravel(), studies, strict=False):
+        name = st.family.name
+        ax.axvspan(*st.in_range, color="0.92", zorder=0, label="in-range")
+        for src in report["sources"]:
+            pts = sorted((r["value"], r["success"] / r["n"]) for r in report["per_value"]
+                         if r["family"] == name and r["source"] == src and r["n"])
+            nom = report["splits"][src]["nominal"]
+            pts = sorted(pts + [(st.family.nominal, nom["success"] / max(nom["n"], 1))])
+            x, y = zip(*pts, strict=True)
+            style = dict(color="k", linestyle="--", linewidth=2) if src == "oracle" else {}
+            ax.plot(x, y, marker=".", label=src, **style)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel(f"{name} ({st.family.unit})")
+        ax.set_ylabel("success")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    axes.ravel()[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"{system_name}: success under perturbed physics (planned with the nominal "
+                 "model)")
+    return _save(fig, path)

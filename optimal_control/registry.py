@@ -218,7 +218,8 @@ _NONNEGATIVE_EDITS = ("frictionloss",)
 
 def split_spec(spec: str) -> tuple[str, dict[str, float]]:
     """``(base spec, model edits)`` of a system spec: ``"pendulum[mass_scale=1.5]"`` ->
-    ``("pendulum", {"mass_scale": 1.5})``; TrajmoeError naming an unknown edit or a bad value."""
+    ``("pendulum", {"mass_scale": 1.5})``; TrajmoeError naming a bad value (an edit the
+    system does not know is refused by ``System.variant``, which knows the system's own)."""
     match = _VARIANT.match(spec.strip())
     if match is None:
         if "[" in spec or "]" in spec:
@@ -228,9 +229,9 @@ def split_spec(spec: str) -> tuple[str, dict[str, float]]:
     edits = {}
     for item in filter(None, (part.strip() for part in match["edits"].split(","))):
         key, _, value = (t.strip() for t in item.partition("="))
-        if key not in VARIANT_EDITS:
-            raise TrajmoeError(f"system {spec!r}: unknown model edit {key!r} (known: "
-                               f"{', '.join(VARIANT_EDITS)})")
+        if not re.fullmatch(r"[A-Za-z_]\w*", key):
+            raise TrajmoeError(f"system {spec!r}: {key!r} is not an edit name (keys: "
+                               f"{', '.join(VARIANT_EDITS)}, or the system's own)")
         try:
             number = float(value)
         except ValueError:
@@ -239,9 +240,11 @@ def split_spec(spec: str) -> tuple[str, dict[str, float]]:
             if not (np.isfinite(number) and number >= 0):
                 raise TrajmoeError(f"system {spec!r}: {key} must be a finite number >= 0, "
                                    f"got {value}")
-        elif not (np.isfinite(number) and number > 0):
+        elif key in VARIANT_EDITS and not (np.isfinite(number) and number > 0):
             raise TrajmoeError(f"system {spec!r}: {key} must be a finite positive number, "
                                f"got {value}")
+        elif not np.isfinite(number):
+            raise TrajmoeError(f"system {spec!r}: {key} must be a finite number, got {value}")
         edits[key] = number
     return match["base"].strip(), edits
 

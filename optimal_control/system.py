@@ -229,7 +229,8 @@ class Validation:
 class TrackingSettings:
     """The TVLQR tracker's defaults for this system (``tracking.rollout.Tracker``): the one
     place they live. ``Q``, ``R``, ``Qf`` None: ``tracking.rollout.default_weights``;
-    ``latency``, ``obs_noise`` (none by default): simulation effects of a robustness study."""
+    ``latency``, ``obs_noise``, ``wind``, ``push`` (none by default): simulation effects of a
+    robustness study."""
 
     control_rate: float = 50.0
     settle_time: float = 2.0
@@ -242,6 +243,8 @@ class TrackingSettings:
     latency: int = 0
     obs_noise: Any = None
     noise_seed: int = 0
+    wind: float = 0.0
+    push: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -257,6 +260,23 @@ class RLTask:
     control_dt: float = 0.1
     max_steps: int = 100
     goal_radius: float = 0.1
+
+
+@dataclass(frozen=True)
+class ModelEdit:
+    """A system's own model edit (``System.model_edits``): a parameter of its physics that
+    ``System.variant`` and robustness studies can change, beside the generic edits.
+
+    ``edit(root, value)`` changes the PyMJCF root (``dm_control.mjcf``) of the system's MJCF in
+    place; ``nominal`` is the value at which it changes nothing. ``in_range`` and ``extreme``
+    are its default ranges in a robustness study (``tracking.perturbations``)."""
+
+    edit: Callable[[Any, float], None]
+    description: str
+    unit: str = "x nominal"
+    nominal: float = 1.0
+    in_range: tuple[float, float] | None = (0.75, 1.25)
+    extreme: tuple[float, float] | None = (0.5, 1.5)
 
 
 @dataclass(frozen=True)
@@ -309,6 +329,8 @@ class System:
     ``obstacle_geoms``: MJCF geoms the simulated system must never touch. MuJoCo's collision
     detection checks them at every physics step of a rollout; a contact ends it as a failure
     (reason ``collision``). Every geom pair that can collide must involve one of them.
+    ``model_edits``: the system's own physics parameters (``ModelEdit``), by name, that
+    ``variant`` takes beside its generic edits (a quadrotor's rotor thrust).
     """
 
     name: str
@@ -332,6 +354,7 @@ class System:
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     description: str = ""
     obstacle_geoms: tuple[str, ...] = ()
+    model_edits: Mapping[str, ModelEdit] = field(default_factory=dict, hash=False)
     _cache: dict = field(default_factory=dict, repr=False, compare=False, hash=False)
 
     def __post_init__(self):
@@ -466,7 +489,8 @@ class System:
     def variant(self, *, mass_scale: float = 1.0, damping_scale: float = 1.0,
                 armature_scale: float = 1.0, frictionloss: float | None = None,
                 gear_scale: float = 1.0, force_range_scale: float = 1.0,
-                friction_scale: float = 1.0, timestep: float | None = None) -> System:
+                friction_scale: float = 1.0, timestep: float | None = None,
+                **own: float) -> System:
         """A copy whose MJCF is edited with PyMJCF (the planning model stays the same).
 
         For robustness studies: the controller plans with the nominal model, MuJoCo runs this
@@ -484,7 +508,8 @@ class System:
           ctrlrange is a setpoint range and stays;
         - ``friction_scale``: every geom's three friction coefficients times s (explicit
           contact pairs keep theirs);
-        - ``timestep``: replaces the physics step.
+        - ``timestep``: replaces the physics step;
+        - ``own``: the system's own edits (``model_edits``) by name, each a finite number.
 
         A value set by a default class is edited in the class. The name lists the edits that
         are not the identity: ``pendulum[damping_scale=2.0,gear_scale=0.5]``.
@@ -494,6 +519,19 @@ class System:
                  "gear_scale": gear_scale, "force_range_scale": force_range_scale,
                  "friction_scale": friction_scale, "timestep": timestep}
         edits = {k: v for k, v in edits.items() if v != _VARIANT_IDENTITY[k]}
+        for key, value in own.items():
+            if key not in self.model_edits:
+                known = [*_VARIANT_IDENTITY, *self.model_edits]
+                raise SystemDefinitionError(f"system {self.name!r}: unknown model edit {key!r} "
+                                            f"(known: {', '.join(known)})")
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                number = math.nan
+            if not math.isfinite(number):
+                raise SystemDefinitionError(f"system {self.name!r}: variant {key} must be a "
+                                            f"finite number, got {value!r}")
+        own = {k: float(v) for k, v in own.items() if float(v) != self.model_edits[k].nominal}
         for key, value in edits.items():
             try:
                 number = float(value)
@@ -534,7 +572,9 @@ class System:
                              friction_scale, builtin=(1.0, 0.005, 0.0001))
         if "timestep" in edits:
             root.option.timestep = timestep
-        tag = ",".join(f"{k}={v}" for k, v in edits.items())
+        for key, value in own.items():
+            self.model_edits[key].edit(root, value)
+        tag = ",".join(f"{k}={v}" for k, v in {**edits, **own}.items())
         out = dataclasses.replace(
             self, name=f"{self.name}[{tag}]" if tag else self.name,
             mjcf=root.to_xml_string(), _cache={},
@@ -543,6 +583,10 @@ class System:
             else self.dynamics,
         )
         _check_variant_model(self.name, nominal, out.model(), edits)
+        for key, value in own.items():
+            if model_fingerprint(out.model()) == model_fingerprint(nominal):
+                raise SystemDefinitionError(f"system {self.name!r}: variant({key}={value}) did "
+                                            "not change the compiled model")
         return out
 
     # -- labels and success ------------------------------------------------------------------

@@ -156,7 +156,7 @@ def test_the_config_reference_is_generated_from_the_schema():
     keys = [f.name for f in dataclasses.fields(ExperimentConfig) if f.name != "source"]
     keys += [f.name for f in dataclasses.fields(TrackingSettings)]
     keys += [*estimator_params("snn"), *estimator_params("moe")]
-    tables = {"models", "data", "tracking", "rerun", "report", "rl"}  # headings, not rows
+    tables = {"models", "data", "tracking", "rerun", "report", "rl", "robustness"}  # headings
     assert [k for k in keys if f"`{k}`" not in text and k not in tables] == []
     assert all(f"`[{t}]`" in text or f"`[[{t}]]`" in text for t in tables)
 
@@ -166,7 +166,7 @@ def test_every_system_field_is_in_the_systems_page():
 
     text = (ROOT / "docs" / "systems.md").read_text(encoding="utf-8")
     classes = (S.System, S.OCP, S.Sampling, S.TrackingSettings, S.Validation, S.RLTask,
-               S.ReportFigures, S.MujocoMap, S.Goal)
+               S.ReportFigures, S.MujocoMap, S.Goal, S.ModelEdit)
     missing = [f"{cls.__name__}.{f.name}" for cls in classes for f in dataclasses.fields(cls)
                if not f.name.startswith("_") and f"`{f.name}`" not in text]
     assert not missing, f"docs/systems.md does not document {missing}"

@@ -68,3 +68,64 @@ def test_bad_effects_are_refused():
         Tracker(system, latency=-1)
     with pytest.raises(ValueError, match="obs_noise"):
         Tracker(system, obs_noise=(-0.1, 0.0))
+
+
+def test_forces_are_mujocos_xfrc_applied_held_over_each_period():
+    system = get_system("pendulum")
+    model, nstep, periods = system.model(), 10, 5
+    x0 = np.array([[0.3, 0.0]])
+    wrench = np.zeros((model.nbody, 6))
+    wrench[1, 0] = 0.4  # a force along x on the pole's centre of mass
+
+    def control(j, ids, x, warned):
+        return np.zeros((len(ids), 1)), np.ones(len(ids), dtype=bool)
+
+    loop = closed_loop(model, system, x0, np.zeros((1, 1)), control, max_periods=periods,
+                       nstep=nstep, forces=lambda j, ids: np.broadcast_to(
+                           wrench * (j == 2), (len(ids), *wrench.shape)))
+    data = mujoco.MjData(model)
+    data.qpos[:], data.qvel[:] = system.mujoco.to_mujoco(x0[0], np.zeros(1))
+    for k in range(periods * nstep):
+        data.xfrc_applied[:] = wrench * (k // nstep == 2)
+        mujoco.mj_step(model, data)
+    np.testing.assert_allclose(loop.final[0], system.mujoco.from_mujoco(data.qpos, data.qvel),
+                               rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("effect", [{"wind": 0.05}, {"push": 0.3}])
+def test_wind_and_push_are_seeded_per_rollout_and_change_the_physics(effect):
+    system = get_system("pendulum")
+    X0, Z = random_reference(system, 8, tf=(1.0, 2.0))
+    nominal = Tracker(system, settle_time=0.5).rollout_batch(X0, Z, workers=1)
+    forced = Tracker(system, settle_time=0.5, noise_seed=1, **effect)
+    a = forced.rollout_batch(X0, Z, workers=1)
+    b = forced.rollout_batch(X0, Z, workers=2, chunk_size=3)
+    np.testing.assert_array_equal(a.final_state, b.final_state)
+    assert np.abs(a.final_state - nominal.final_state).max() > 1e-4
+    reseeded = Tracker(system, settle_time=0.5, noise_seed=2, **effect)
+    assert not np.allclose(reseeded.rollout_batch(X0, Z, workers=1).final_state, a.final_state)
+    assert forced.settings()[next(iter(effect))] == next(iter(effect.values()))
+    assert forced.settings()["noise_seed"] == 1 and "noise_seed" not in Tracker(system).settings()
+
+
+def test_a_push_acts_once_at_its_drawn_time():
+    system = get_system("pendulum")
+    X0, Z = random_reference(system, 4, tf=(1.0, 2.0))
+    tracker = Tracker(system, settle_time=0.5, push=0.5, noise_seed=0)
+    forces = tracker._external_forces(np.arange(4), Z[:, -1])
+    active = np.array([[np.abs(forces(j, np.arange(4))).max(axis=(1, 2)) > 0 for j in range(200)]])
+    per_rollout = active[0].sum(axis=0)
+    np.testing.assert_array_equal(per_rollout, 1)
+    when = active[0].argmax(axis=0) * tracker.control_period
+    assert (when < Z[:, -1]).all()
+    # the velocity change over the period: mass x (push / period) for one period
+    f = forces(int(active[0].argmax(axis=0)[0]), np.arange(1))[0, 1, :3]
+    np.testing.assert_allclose(np.linalg.norm(f) * tracker.control_period, 0.5 * 1.0)
+    assert abs(f[2]) < 1e-12  # perpendicular to gravity
+
+
+def test_bad_forces_are_refused():
+    system = get_system("pendulum")
+    for effect in ({"wind": -1.0}, {"push": float("nan")}):
+        with pytest.raises(ValueError, match=next(iter(effect))):
+            Tracker(system, **effect)

@@ -12,6 +12,8 @@ Reasons: ok, missed, diverged, nan, collision, invalid-reference, invalid-initia
 ``rollout_batch(system, X0, Z, workers=2, **tracker_options)`` is the one-call form.
 ``random_reference`` / ``integrate_reference`` make planning-model-feasible references.
 ``validate_system(system)``: the physics checks of ``trajmoe validate-system``.
+``perturb(system, tracker, {"mass": 1.3, "latency": 0.5})``: physics that differs from the
+planner's (``tracking.perturbations``: the families of a robustness study).
 The gymnasium environment (the ``rl`` extra): ``SystemEnv(system, region)``, its ``TaskSpec``,
 ``region_states``, ``register_envs``. A dm_control environment: ``tracking.dmc.environment``.
 """
@@ -27,11 +29,13 @@ _LAZY = {
     "TaskSpec": "tracking.gym_env",
     "region_states": "tracking.gym_env",
     "register_envs": "tracking.gym_env",
+    "perturb": "tracking.perturbations",
 }
 
 __all__ = [
     "REASONS", "RolloutResults", "SystemEnv", "TaskSpec", "Tracker", "default_weights",
-    "integrate_reference", "log_rollouts", "random_reference", "region_states", "register_envs",
+    "integrate_reference", "log_rollouts", "perturb", "random_reference", "region_states",
+    "register_envs",
     "rollout_batch", "validate_system",
 ]
 

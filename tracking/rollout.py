@@ -183,14 +183,21 @@ class Tracker:
             many steps after the state it was computed from was read (0: none).
         obs_noise: standard deviation of Gaussian noise on the state the feedback sees, one
             per state (or one for all); the physics and the success judge the true state.
-        noise_seed: seed of that noise; rollout i's noise depends only on (noise_seed, i).
+        noise_seed: seed of that noise and of the external forces; rollout i's draws depend
+            only on (noise_seed, i).
+        wind: a constant external acceleration (model units, e.g. m/s^2) of every body (the
+            force mass x wind at its centre of mass), in a direction drawn per rollout
+            perpendicular to gravity (in the x-y plane without gravity).
+        push: one push per rollout: every body's velocity changed by this much (model units)
+            over one control period, at a time drawn in [0, tf), in a drawn direction as wind's.
     """
 
     def __init__(self, system: System, control_rate: float | None = None,
                  settle_time: float | None = None, Q=None, R=None, Qf=None,
                  interpolation: str | None = None, substeps: int | None = None,
                  divergence_limit: float | None = None, max_tf: float | None = None, model=None,
-                 latency: int | None = None, obs_noise=None, noise_seed: int | None = None):
+                 latency: int | None = None, obs_noise=None, noise_seed: int | None = None,
+                 wind: float | None = None, push: float | None = None):
         # arguments left None take the system's defaults (``system.tracking``)
         d = system.tracking
         control_rate = d.control_rate if control_rate is None else control_rate
@@ -204,6 +211,8 @@ class Tracker:
         latency = d.latency if latency is None else latency
         obs_noise = d.obs_noise if obs_noise is None else obs_noise
         noise_seed = d.noise_seed if noise_seed is None else noise_seed
+        wind = d.wind if wind is None else wind
+        push = d.push if push is None else push
         if not control_rate > 0:
             raise ValueError(f"control_rate must be positive, got {control_rate!r}")
         if not settle_time >= 0:
@@ -237,6 +246,10 @@ class Tracker:
         if not (np.isfinite(noise).all() and (noise >= 0).all()):
             raise ValueError(f"obs_noise must be >= 0 per state, got {obs_noise!r}")
         self.obs_noise, self.noise_seed = noise, int(noise_seed)
+        for name, value in (("wind", wind), ("push", push)):
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        self.wind, self.push = float(wind), float(push)
         self.u_lower = np.asarray(system.ocp.u_lower, dtype=float)
         self.u_upper = np.asarray(system.ocp.u_upper, dtype=float)
         self._planning: dict[int, PlanningModel] = {}
@@ -254,13 +267,35 @@ class Tracker:
             "Qf": self.Qf.tolist(), **self.effects(),
         }
 
+    def replace(self, **changes) -> Tracker:
+        """A Tracker with these arguments changed and the others as this one's (``model``
+        None: this one's), sharing its planning models while the control period stays."""
+        args = dict(control_rate=1.0 / self.control_period, settle_time=self.settle_time,
+                    Q=self.Q, R=self.R, Qf=self.Qf, interpolation=self.interpolation,
+                    substeps=self.substeps, divergence_limit=self.divergence_limit,
+                    max_tf=self.max_tf, model=self.model, latency=self.latency,
+                    obs_noise=self.obs_noise, noise_seed=self.noise_seed, wind=self.wind,
+                    push=self.push)
+        args.update({k: v for k, v in changes.items() if not (k == "model" and v is None)})
+        new = Tracker(self.system, **args)
+        if (new.control_period, new.substeps) == (self.control_period, self.substeps):
+            new._planning = self._planning
+        return new
+
     def effects(self) -> dict:
-        """The simulation effects set (latency, observation noise), none when nominal."""
+        """The simulation effects set (latency, observation noise, wind, push), none when
+        nominal."""
         out = {}
         if self.latency:
             out["latency"] = self.latency
         if self.obs_noise.any():
-            out.update(obs_noise=self.obs_noise.tolist(), noise_seed=self.noise_seed)
+            out["obs_noise"] = self.obs_noise.tolist()
+        if self.wind:
+            out["wind"] = self.wind
+        if self.push:
+            out["push"] = self.push
+        if self.obs_noise.any() or self.wind or self.push:
+            out["noise_seed"] = self.noise_seed
         return out
 
     def planning_model(self, threads: int = 1) -> PlanningModel:
@@ -390,6 +425,39 @@ class Tracker:
         return np.stack([np.random.default_rng(np.random.SeedSequence([self.noise_seed, int(i)]))
                          .normal(size=(periods, self.system.nx)) for i in rows]) * self.obs_noise
 
+    def _external_forces(self, rows: np.ndarray, tf: np.ndarray):
+        """``forces(j, ids) -> (len(ids), nbody, 6)`` of rollouts ``rows`` (their indices in the
+        batch; ``ids`` index ``rows``) at control period j: the wind, plus the push in its
+        period; None without either."""
+        if not (self.wind or self.push):
+            return None
+        m = self.model
+        g = np.asarray(m.opt.gravity, dtype=float)
+        # an orthonormal basis of the plane perpendicular to gravity (x-y without gravity)
+        axis = g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else np.array([0.0, 0.0, 1.0])
+        e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(axis, e1)
+        draws = np.array([np.random.default_rng(np.random.SeedSequence(
+            [self.noise_seed, int(i), 1])).random(3) for i in rows]).reshape(-1, 3)
+        wind_dir = (np.cos(2 * np.pi * draws[:, :1]) * e1
+                    + np.sin(2 * np.pi * draws[:, :1]) * e2)
+        push_dir = (np.cos(2 * np.pi * draws[:, 1:2]) * e1
+                    + np.sin(2 * np.pi * draws[:, 1:2]) * e2)
+        push_period = np.floor(draws[:, 2] * np.nan_to_num(tf) / self.control_period)
+        mass = np.asarray(m.body_mass, dtype=float)
+
+        def forces(j, ids):
+            acc = self.wind * wind_dir[ids]
+            if self.push:
+                acc = acc + (push_period[ids] == j)[:, None] * (
+                    self.push / self.control_period) * push_dir[ids]
+            out = np.zeros((len(ids), m.nbody, 6))
+            out[:, :, :3] = mass[None, :, None] * acc[:, None, :]
+            return out
+
+        return forces
+
     def _run_chunk(self, X0, Z, workers, record, rows) -> RolloutResults:
         s = self.system
         n, nx, nu = X0.shape[0], s.nx, s.nu
@@ -466,7 +534,8 @@ class Tracker:
 
         loop = closed_loop(self.model, s, x0[ids_all], ur[ids_all, 0], control,
                            max_periods=J, nstep=self.physics_per_control, workers=workers,
-                           delay=self.latency)
+                           delay=self.latency,
+                           forces=self._external_forces(rows[ids_all], tf[ids_all]))
         final[ids_all], steps[ids_all] = last[ids_all], loop.steps
         hit = ids_all[loop.collision]
         final[hit] = loop.final[loop.collision]
@@ -513,7 +582,8 @@ class LoopOutcome:
 
 
 def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, *,
-                max_periods: int, nstep: int, workers: int = 1, delay: int = 0) -> LoopOutcome:
+                max_periods: int, nstep: int, workers: int = 1, delay: int = 0,
+                forces=None) -> LoopOutcome:
     """n closed-loop simulations of ``model`` in one ``mujoco.batch.Batch``, one control period
     (``nstep`` physics steps, zero-order hold of ``ctrl = system.mujoco.ctrl(x, u)``) at a time.
 
@@ -526,7 +596,8 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
 
     ``delay``: control latency in physics steps: the control decided at a period reaches the
     actuators ``delay`` physics steps later (until then the one before holds; zero before the
-    first).
+    first). ``forces(j, ids)``: the external forces (len(ids), nbody, 6) (MuJoCo's
+    ``xfrc_applied``: force and torque at each body's centre of mass) held over period j.
 
     A system with ``obstacle_geoms`` is stepped by ``Batch.rollout``, which reports the contact
     count after every physics step: a simulation that touches an obstacle stops there
@@ -551,6 +622,7 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
     qpos_b[:] = qp0
     qvel_b[:] = qv0
     ctrl_b[:] = 0.0
+    xfrc_b = batch.bind("xfrc_applied") if forces is not None else None
     running = np.ones(n, dtype=bool)
     warn0 = batch.warning[:, :, 1].sum(axis=1).copy()
     # the controls of the last periods, for the latency: period j applies those of j - lag
@@ -574,6 +646,8 @@ def closed_loop(model, system: System, x0: np.ndarray, u0: np.ndarray, control, 
                 break
             ids = ids[go]
             history[ids, j % (lag + 2)] = mp.ctrl(x[go], u)
+            if forces is not None:
+                xfrc_b[ids] = forces(j, ids)
 
             # (physics steps, period whose controls act) of this period: those decided at
             # period j - lag, after `split` steps of the ones before (zero before the first)

@@ -36,6 +36,7 @@ import models_xml
 from optimal_control.system import (
     OCP,
     Goal,
+    ModelEdit,
     MujocoMap,
     ReportFigures,
     RLTask,
@@ -234,6 +235,14 @@ def class_name(label: int) -> str:
     return "".join("R" if (int(label) >> k) & 1 else "L" for k in range(len(obstacles())))
 
 
+def scale_thrust(root, scale: float) -> None:
+    """Every rotor's thrust per newton of command times ``scale`` (its drag torque stays)."""
+    for rotor in root.find_all("actuator"):
+        gear = np.array(rotor.gear, dtype=float)
+        gear[:3] *= scale
+        rotor.gear = gear
+
+
 def make_system() -> System:
     inf = np.inf
     tilt = TILT_MAX
@@ -293,4 +302,6 @@ def make_system() -> System:
         ),
         figures=ReportFigures(plane=(0, 1), paths=(0, 1), class_name=class_name),
         description="quadrotor around three cylinders to a hover; up to 8 homotopy classes",
+        model_edits={"thrust_scale": ModelEdit(
+            scale_thrust, "every rotor's thrust per unit of command (the drag torque stays)")},
     )

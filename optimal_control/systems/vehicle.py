@@ -19,7 +19,16 @@ from __future__ import annotations
 import numpy as np
 
 import models_xml
-from optimal_control.system import OCP, Goal, MujocoMap, RLTask, Sampling, System, Validation
+from optimal_control.system import (
+    OCP,
+    Goal,
+    ModelEdit,
+    MujocoMap,
+    RLTask,
+    Sampling,
+    System,
+    Validation,
+)
 
 GOAL_HEADINGS = (-2 * np.pi, 0.0, 2 * np.pi)
 DIRECTIONS = ("forward", "backward")
@@ -106,6 +115,14 @@ def expert_cusp_labels(system: System, Z) -> np.ndarray:
     return 2 * expert_labels(system, Z) + has_cusp(system, Z)
 
 
+def scale_tyre_damping(root, scale: float) -> None:
+    """The lateral damper at the axle (the tyres' grip) times ``scale``."""
+    tyres = root.find("actuator", "tyres")
+    bias = np.array(tyres.biasprm, dtype=float)
+    bias[2] *= scale
+    tyres.biasprm = bias
+
+
 def make_system() -> System:
     return System(
         name="vehicle",
@@ -150,4 +167,8 @@ def make_system() -> System:
             },
         ),
         description="planar car to the origin, forward or backward; 6 homotopy classes",
+        # the damper that enforces no side slip matters at orders of magnitude, not by 25 %
+        model_edits={"tyre_damping_scale": ModelEdit(
+            scale_tyre_damping, "the tyres' lateral damping (side slip when low)",
+            in_range=(0.1, 1.0), extreme=(0.01, 1.0))},
     )
