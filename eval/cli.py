@@ -14,7 +14,8 @@ import sys
 from optimal_control.errors import TrajmoeError
 
 COMMAND_MODULES = (
-    "eval.cmd_systems", "eval.cmd_data", "eval.cmd_train", "eval.cmd_experiments", "eval.cmd_rl",
+    "eval.cmd_systems", "eval.cmd_data", "eval.cmd_train", "eval.cmd_plan", "eval.cmd_experiments",
+    "eval.cmd_rl",
 )
 
 

@@ -413,6 +413,23 @@ class MoE(RegressorMixin, NetworkEstimator):
         self._check_fitted("predict_expert")
         return self._frozen_gate(check_query("MoE", P, self.n_features_in_)).argmax(axis=1)
 
+    def predict_top(self, P: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` most probable experts of each query and their own predictions (not
+        blended): ``(experts (n_queries, k), predictions (n_queries, k, n_outputs))``, the
+        gate's most probable expert first. Warm starts of a solver (``Planner``).
+        """
+        self._check_fitted("predict_top")
+        P = check_query("MoE", P, self.n_features_in_)
+        if not (isinstance(k, int | np.integer) and 1 <= k <= self.n_experts_):
+            raise MoEError(f"k must be an int in [1, {self.n_experts_}] (the MoE's experts), "
+                           f"got {k!r}")
+        order = np.argsort(-self._frozen_gate(P), axis=1, kind="stable")[:, :k]
+        out = np.empty((len(P), k, self.n_outputs_))
+        for e in np.unique(order):
+            rows, cols = np.nonzero(order == e)
+            out[rows, cols] = self._frozen_experts[e](P[rows])
+        return order, out
+
     def predict_proba(self, P: Any) -> np.ndarray:
         """Gate probabilities ``softmax(logits / T)``, shape ``(n_queries, n_experts_)``.
 

@@ -50,6 +50,15 @@ WARM_OPTIONS = {
 }
 
 
+#: A polish from a guess near the optimum (a learned prediction, no multipliers): the warm start
+#: with zero multipliers, the barrier parameter and the pushes off the bounds small enough that
+#: an exact solution comes back in 1-3 iterations (2 typically).
+POLISH_OPTIONS = {**WARM_OPTIONS, "ipopt.mu_init": 1e-9,
+                  **{f"ipopt.warm_start_{k}": 1e-9 for k in (
+                      "bound_push", "bound_frac", "slack_bound_push", "slack_bound_frac",
+                      "mult_bound_push")}}
+
+
 @dataclass
 class SolveResult:
     """One IPOPT solve. ``z`` is the trajectory vector (paper layout)."""
@@ -136,6 +145,8 @@ class Transcription:
         self.jit = False
         self.library = None
         self.nlp = nlp
+        self._extra = extra
+        self._polish = None
         if library is not None:
             try:
                 self._cold = ca.nlpsol("cold", "ipopt", library, {**COLD_OPTIONS, **extra})
@@ -164,10 +175,10 @@ class Transcription:
         w0 = s.pack(X, U, tf)
         return np.clip(w0, self.lbx, self.ubx)
 
-    def solve(self, x0, goal: int, w0, lam_x0=None, lam_g0=None) -> SolveResult:
+    def solve(self, x0, goal: int, w0, lam_x0=None, lam_g0=None, *, solver=None) -> SolveResult:
         """Solve from primal ``w0``; with multipliers, the warm-start solver is used."""
         warm = lam_x0 is not None and lam_g0 is not None
-        solver = self._warm if warm else self._cold
+        solver = solver or (self._warm if warm else self._cold)
         args = dict(
             x0=np.asarray(w0, float), p=np.concatenate([np.asarray(x0, float),
                                                         self.goal_targets[goal]]),
@@ -197,6 +208,18 @@ class Transcription:
 
     def solve_cold(self, x0, goal: int, guess: str) -> SolveResult:
         return self.solve(x0, goal, self.guess(x0, goal, guess))
+
+    def polish(self, x0, goal: int, w0) -> SolveResult:
+        """Solve from a primal guess near the optimum (a learned prediction), clipped to the
+        bounds: IPOPT warm started with zero multipliers (``POLISH_OPTIONS``)."""
+        import casadi as ca
+
+        if self._polish is None:
+            source = self.library if self.library is not None else self.nlp
+            self._polish = ca.nlpsol("polish", "ipopt", source, {**POLISH_OPTIONS, **self._extra})
+        w0 = np.clip(np.asarray(w0, float), self.lbx, self.ubx)
+        return self.solve(x0, goal, w0, np.zeros(self.nw), np.zeros(self.ng),
+                          solver=self._polish)
 
 
 def cache_dir() -> str:

@@ -1,0 +1,144 @@
+"""The global optimum online: how often each way of starting the solver reaches the dataset's
+optimum, and how fast, side by side in one run.
+
+On validation states whose global optimum the experiment's dataset holds (the generator's
+multi-start with neighbour sweeps: the reference cost), every method solves the system's
+compiled NLP (IPOPT) and keeps its best converged solution:
+
+- multi-start online: every cold start of the system (each goal, each guess), the best kept:
+  what a user without a model runs; its median latency is the baseline of the ratios;
+- one cold start: the system's first goal and guess;
+- nearest neighbours (Tang & Hauser's NNOC): the solutions of the 1 and the k nearest training
+  states (standardised; scikit-learn) as warm starts;
+- SNN and MoE top-1, MoE top-k (k = its experts): ``Planner`` (the model's guesses polished).
+
+Per method: the states within 0.1 % of the reference cost, the median and p95 latency per state
+(model query or neighbour search included), the median IPOPT iterations (all of a state's
+solves), and the median latency against the multi-start's.
+
+    python bench/planner.py --run runs/pendulum [--n 200] [--moe moe-custom] [--snn snn]
+                            [--out planner.json]
+
+``--run``: an experiment's output directory (``trajmoe run`` / ``reproduce``: data/train,
+data/validation, models/). One process, one thread of IPOPT: latencies are per state, sequential.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from moe import load_model  # noqa: E402
+from optimal_control.dataset import load_dataset  # noqa: E402
+from optimal_control.planner import Planner  # noqa: E402
+from optimal_control.system import nearest_goal_labels  # noqa: E402
+
+WITHIN = 1e-3  # 0.1 % of the reference cost
+
+
+def best_of(tr, x0, starts):
+    """(cost, total iterations) of the best converged solve over ``starts`` [(goal, guess or
+    z, cold?)]."""
+    cost, iterations = np.inf, 0
+    for goal, start, cold in starts:
+        r = tr.solve_cold(x0, goal, start) if cold else tr.polish(x0, goal, start)
+        iterations += r.iterations
+        if r.converged:
+            cost = min(cost, r.cost)
+    return cost, iterations
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", type=Path, required=True, help="an experiment's output directory")
+    ap.add_argument("--n", type=int, default=200, help="validation states (the first n) [200]")
+    ap.add_argument("--moe", default="moe-custom", help="MoE model id in RUN/models")
+    ap.add_argument("--snn", default="snn", help="SNN model id in RUN/models")
+    ap.add_argument("--neighbours", type=int, default=5, help="k of the k-NN warm start [5]")
+    ap.add_argument("--out", type=Path, help="also write the table as JSON")
+    args = ap.parse_args(argv)
+    from sklearn.neighbors import NearestNeighbors
+    from tqdm import tqdm
+
+    train = load_dataset(args.run / "data" / "train")
+    val = load_dataset(args.run / "data" / "validation")
+    system = val.system
+    rows = np.flatnonzero(val.converged)[: args.n]
+    states, reference = val.P[rows], val.cost[rows]
+    moe = load_model(args.run / "models" / args.moe)
+    snn = load_model(args.run / "models" / args.snn)
+    k_top = moe.n_experts_
+    planners = {"snn": Planner(system, snn), f"{args.moe} top-1": Planner(system, moe),
+                f"{args.moe} top-{k_top}": Planner(system, moe, candidates=k_top)}
+    tr = planners["snn"].transcription
+    conv = train.converged
+    mean, std = train.P[conv].mean(axis=0), train.P[conv].std(axis=0) + 1e-12
+    nn = NearestNeighbors(n_neighbors=args.neighbours).fit((train.P[conv] - mean) / std)
+    train_Z = train.Z[conv]
+    goals, guesses = range(len(system.ocp.goals)), system.ocp.guesses
+
+    def multi_start(x0):
+        return best_of(tr, x0, [(g, guess, True) for g in goals for guess in guesses])
+
+    def one_cold(x0):
+        return best_of(tr, x0, [(0, guesses[0], True)])
+
+    def neighbours(k):
+        def run(x0):
+            idx = nn.kneighbors(((x0 - mean) / std)[None], n_neighbors=k,
+                                return_distance=False)[0]
+            starts = [(int(nearest_goal_labels(system, train_Z[i][None])[0]), train_Z[i],
+                       False) for i in idx]
+            return best_of(tr, x0, starts)
+        return run
+
+    def planned(planner):
+        def run(x0):
+            p = planner.plan(x0)
+            return p.cost, p.total_iterations
+        return run
+
+    methods = {"multi-start online": multi_start, "one cold start": one_cold,
+               "1-NN warm start": neighbours(1),
+               f"{args.neighbours}-NN warm start": neighbours(args.neighbours),
+               **{name: planned(p) for name, p in planners.items()}}
+    results = {}
+    for name, method in methods.items():
+        cost, its, secs = np.empty(len(states)), np.empty(len(states)), np.empty(len(states))
+        for i, x0 in enumerate(tqdm(states, desc=name, unit="state", leave=False)):
+            t0 = time.perf_counter()
+            cost[i], its[i] = method(x0)
+            secs[i] = time.perf_counter() - t0
+        within = cost <= reference + WITHIN * np.abs(reference)
+        results[name] = {"within": int(within.sum()), "n": len(states),
+                         "median_ms": float(np.median(secs) * 1e3),
+                         "p95_ms": float(np.percentile(secs, 95) * 1e3),
+                         "median_iterations": float(np.median(its)),
+                         "cheaper_than_reference": int(np.sum(
+                             cost < reference - WITHIN * np.abs(reference)))}
+    base = results["multi-start online"]["median_ms"]
+    print(f"{system.name}: {len(states)} validation states of {args.run}, reference: the "
+          "dataset's cost (multi-start with neighbour sweeps)")
+    head = (f"{'method':<24}{'within 0.1 %':>14}{'median ms':>11}{'p95 ms':>9}"
+            f"{'median its':>12}{'latency / multi-start':>23}")
+    print(head + "\n" + "-" * len(head))
+    for name, r in results.items():
+        r["latency_ratio"] = r["median_ms"] / base
+        print(f"{name:<24}{r['within']:>7}/{r['n']:<6}{r['median_ms']:>11.2f}{r['p95_ms']:>9.1f}"
+              f"{r['median_iterations']:>12.0f}{r['latency_ratio']:>23.3f}")
+    if args.out is not None:
+        args.out.write_text(json.dumps({"system": system.name, "run": str(args.run),
+                                        "methods": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

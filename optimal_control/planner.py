@@ -1,0 +1,143 @@
+"""The global optimum online: a learned model's guesses polished by the system's NLP.
+
+``Planner(system, model, candidates=k)`` asks the model for the trajectories of the gate's ``k``
+most probable experts (a MoE's ``predict_top``; an SNN gives one), solves the system's compiled
+NLP from each (``Transcription.polish``: IPOPT warm started, towards the goal the guess's final
+knot is nearest to) and returns the best converged solution. When none converges, the system's
+cold starts run (every goal, every guess), and the plan says so. The model is duck-typed
+(``predict``, optionally ``predict_top``), so this module imports no learning code.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from optimal_control.errors import TrajmoeError
+from optimal_control.system import System, nearest_goal_labels
+
+__all__ = ["Plan", "Planner"]
+
+
+@dataclass
+class Plan:
+    """One planned state: the best solution ``z`` and its ``cost`` (inf when nothing
+    converged), its ``goal``, which ``candidate`` won (its rank among the model's guesses, -1
+    for a cold start) and that candidate's ``expert`` (-1 without experts), the winner's IPOPT
+    ``iterations`` and those of every solve (``total_iterations``), the wall ``seconds`` of the
+    whole plan (model and solves), and ``cold``: the cold starts ran because no guess
+    converged."""
+
+    z: np.ndarray
+    cost: float
+    converged: bool
+    goal: int
+    candidate: int
+    expert: int
+    iterations: int
+    total_iterations: int
+    seconds: float
+    cold: bool
+    status: str
+
+
+class Planner:
+    """Plans of ``system`` from ``model``'s guesses (see the module docstring).
+
+    Args:
+        system: the System whose OCP is solved.
+        model: a fitted estimator of that system (``predict(P) -> Z``; a MoE's
+            ``predict_top(P, k)`` gives its top-k experts' guesses).
+        candidates: how many of the gate's most probable experts warm start the solver,
+            1 … the model's experts (an SNN: 1).
+        codegen: solve with the system's NLP compiled by gcc (cached per machine; falls back
+            to CasADi's interpreted functions without a compiler).
+        cold_fallback: run the system's cold starts when no guess converges.
+    """
+
+    def __init__(self, system: System, model, *, candidates: int = 1, codegen: bool = True,
+                 cold_fallback: bool = True):
+        from optimal_control.ocp import Transcription, compile_library
+
+        n_in, n_out = getattr(model, "n_features_in_", None), getattr(model, "n_outputs_", None)
+        if (n_in, n_out) != (system.nx, system.trajectory_dim):
+            raise TrajmoeError(f"the model maps {n_in} -> {n_out} values but {system.name} "
+                               f"needs {system.nx} -> {system.trajectory_dim}: a model of "
+                               "another system?")
+        trained_on = getattr(model, "metadata_", {}).get("system")
+        if trained_on is not None and trained_on != system.name:
+            raise TrajmoeError(f"the model was trained on {trained_on!r}, not {system.name!r}")
+        most = getattr(model, "n_experts_", 1) if hasattr(model, "predict_top") else 1
+        if not (isinstance(candidates, int | np.integer) and 1 <= candidates <= most):
+            raise TrajmoeError(f"candidates must be a whole number in [1, {most}] (the model's "
+                               f"experts), got {candidates!r}")
+        self.system, self.model, self.candidates = system, model, int(candidates)
+        self.cold_fallback = bool(cold_fallback)
+        library = compile_library(system) if codegen else None
+        self.transcription = Transcription(system, library=library)
+
+    def guesses(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(experts (n, k), guesses (n, k, m))``: the model's candidates for each state."""
+        states = self.check_states(states)
+        if hasattr(self.model, "predict_top"):
+            return self.model.predict_top(states, self.candidates)
+        Z = np.asarray(self.model.predict(states), dtype=float)
+        return np.full((len(states), 1), -1), Z[:, None, :]
+
+    def plan(self, x0) -> Plan:
+        """The plan of one state ``x0`` (nx,)."""
+        t0 = time.perf_counter()
+        x0 = self.check_states(x0)[0]
+        experts, Z = self.guesses(x0[None])
+        return self._polish(x0, experts[0], Z[0], t0)
+
+    def plan_batch(self, states, *, progress=None) -> list[Plan]:
+        """The plans of ``states`` (n, nx), one after another (the model's guesses in one
+        batch); ``progress(k)``: k plans done."""
+        states = self.check_states(states)
+        experts, Z = self.guesses(states)
+        out = []
+        for i, x0 in enumerate(states):
+            out.append(self._polish(x0, experts[i], Z[i], time.perf_counter()))
+            if progress is not None:
+                progress(i + 1)
+        return out
+
+    # -----------------------------------------------------------------------------------------
+    def check_states(self, states) -> np.ndarray:
+        """``states`` as a float array (n >= 1, nx); TrajmoeError naming what is wrong."""
+        X = np.atleast_2d(np.asarray(states, dtype=float))
+        if X.ndim != 2 or X.shape[1] != self.system.nx or len(X) == 0:
+            raise TrajmoeError(f"a state of {self.system.name} has {self.system.nx} entries, "
+                               f"got shape {np.shape(states)}")
+        if not np.isfinite(X).all():
+            raise TrajmoeError("states must be finite")
+        return X
+
+    def _polish(self, x0, experts, Z, t0: float) -> Plan:
+        tr, best, total = self.transcription, None, 0
+        for rank, z in enumerate(Z):
+            if not np.isfinite(z).all():
+                continue
+            goal = int(nearest_goal_labels(self.system, z[None])[0])
+            r = tr.polish(x0, goal, z)
+            total += r.iterations
+            if r.converged and (best is None or r.cost < best[0].cost):
+                best = (r, goal, rank, int(experts[rank]))
+        cold = best is None and self.cold_fallback
+        if cold:
+            for goal in range(len(self.system.ocp.goals)):
+                for guess in self.system.ocp.guesses:
+                    r = tr.solve_cold(x0, goal, guess)
+                    total += r.iterations
+                    if r.converged and (best is None or r.cost < best[0].cost):
+                        best = (r, goal, -1, -1)
+        seconds = time.perf_counter() - t0
+        if best is None:
+            return Plan(np.full(tr.nw, np.nan), float("inf"), False, -1, -1, -1, 0, total,
+                        seconds, cold, "no start converged")
+        r, goal, rank, expert = best
+        return Plan(r.z, r.cost, True, goal, rank, expert, r.iterations, total, seconds, cold,
+                    r.status)

@@ -1,0 +1,130 @@
+"""The Planner: a model's guesses polished by the system's NLP (real IPOPT solves)."""
+
+import numpy as np
+import pytest
+
+from optimal_control import get_system
+from optimal_control.errors import TrajmoeError
+from optimal_control.ocp import Transcription
+from optimal_control.planner import Planner
+
+
+class Guesses:
+    """A stand-in for a fitted MoE whose gate ranks fixed trajectories (one per expert) in a
+    given order: what a real model's ``predict_top`` returns, without training one."""
+
+    def __init__(self, system, Z, order):
+        self.Z, self.order = np.asarray(Z), list(order)
+        self.n_features_in_, self.n_outputs_ = system.nx, system.trajectory_dim
+        self.n_experts_ = len(Z)
+        self.metadata_ = {"system": system.name}
+
+    def predict(self, P):
+        return np.repeat(self.Z[self.order[0]][None], len(np.atleast_2d(P)), axis=0)
+
+    def predict_top(self, P, k):
+        n = len(np.atleast_2d(P))
+        experts = np.repeat(np.array(self.order[:k])[None], n, axis=0)
+        return experts, self.Z[experts]
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    system = get_system("pendulum")
+    x0 = np.array([0.4, 0.2])
+    tr = Transcription(system)
+    # the local optima towards each upright goal; the cheaper one is the global optimum
+    sols = [tr.solve_cold(x0, g, system.ocp.guesses[0]) for g in range(2)]
+    assert all(s.converged for s in sols)
+    return system, x0, sols
+
+
+def test_a_polish_from_the_exact_solution_returns_it_in_about_two_iterations(pendulum):
+    system = pendulum[0]
+    tr = Transcription(system)
+    iterations = []
+    for x0 in np.random.default_rng(0).uniform(-2, 2, (6, 2)):
+        for goal in range(2):
+            exact = tr.solve_cold(x0, goal, "default")
+            r = tr.polish(x0, goal, exact.z)
+            assert r.converged and r.cost == pytest.approx(exact.cost, rel=1e-8)
+            np.testing.assert_allclose(r.z, exact.z, atol=1e-5)
+            iterations.append(r.iterations)
+    # the exact solutions are IPOPT's to its tolerance: the polish re-certifies them
+    assert np.median(iterations) <= 2 and max(iterations) <= 3, iterations
+
+
+def test_top_two_finds_the_optimum_where_the_top_expert_is_of_the_wrong_class(pendulum):
+    system, x0, sols = pendulum
+    best, worse = np.argsort([s.cost for s in sols])
+    assert sols[worse].cost > sols[best].cost * 1.01  # two distinct local optima
+    # the gate puts the wrong class first; its guess leads to the other local optimum
+    model = Guesses(system, [sols[worse].z, sols[best].z], order=[0, 1])
+    one = Planner(system, model, candidates=1, codegen=False).plan(x0)
+    two = Planner(system, model, candidates=2, codegen=False).plan(x0)
+    assert one.converged and one.cost == pytest.approx(sols[worse].cost, rel=1e-6)
+    assert two.converged and two.cost == pytest.approx(sols[best].cost, rel=1e-6)
+    assert (two.candidate, two.expert, two.goal) == (1, 1, int(best))
+    assert two.total_iterations > two.iterations and not two.cold and two.seconds > 0
+
+
+def test_no_converged_guess_falls_back_to_the_cold_starts(pendulum):
+    system, x0, sols = pendulum
+    model = Guesses(system, [np.full(system.trajectory_dim, np.nan)], order=[0])
+    plan = Planner(system, model, codegen=False).plan(x0)
+    assert plan.cold and plan.converged and plan.candidate == -1
+    assert plan.cost == pytest.approx(min(s.cost for s in sols), rel=1e-6)
+    bare = Planner(system, model, codegen=False, cold_fallback=False).plan(x0)
+    assert not bare.converged and bare.cost == np.inf and not bare.cold
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda s: Guesses(get_system("vehicle"), np.zeros((1, 149)), [0]), "another system"),
+    (lambda s: Guesses(s, np.zeros((2, s.trajectory_dim)), [0, 1]), None),
+])
+def test_a_model_of_another_system_is_refused(pendulum, make, message):
+    system = pendulum[0]
+    if message is None:
+        with pytest.raises(TrajmoeError, match="candidates must be a whole number in \\[1, 2\\]"):
+            Planner(system, make(system), candidates=3, codegen=False)
+        return
+    with pytest.raises(TrajmoeError, match=message):
+        Planner(system, make(system), codegen=False)
+
+
+def test_a_state_of_the_wrong_size_is_refused(pendulum):
+    system, x0, sols = pendulum
+    planner = Planner(system, Guesses(system, [sols[0].z], [0]), codegen=False)
+    for bad in (np.zeros(3), np.zeros((0, 2)), np.array([np.nan, 0.0])):
+        with pytest.raises(TrajmoeError):
+            planner.plan(bad)
+
+
+def test_cli_plan_writes_the_plans_and_refuses_bad_input_in_one_line(tmp_path, cli):
+    from moe import SNN
+
+    system = get_system("pendulum")
+    rng = np.random.default_rng(0)
+    tr = Transcription(system)
+    P = rng.uniform(-1, 1, (12, 2))
+    Z = np.array([tr.solve_cold(p, 1, "default").z for p in P])
+    SNN(hidden=(8,), max_epochs=5, random_state=0).fit(P, Z).save(
+        tmp_path / "snn", metadata={"system": "pendulum"})
+    np.save(tmp_path / "states.npy", P[:3])
+    out = tmp_path / "plans.npz"
+    ok = cli("plan", "--model", tmp_path / "snn", "--states", tmp_path / "states.npy",
+             "--out", out, "--no-codegen", "--json")
+    assert ok.returncode == 0, ok.stderr
+    with np.load(out) as f:
+        assert f["z"].shape == (3, system.trajectory_dim) and f["converged"].all()
+    for flags, message in (
+        (("--candidates", "0"), "candidates must be a whole number in [1, 1]"),
+        (("--states", tmp_path / "wide.npy"), "a state of pendulum has 2 entries"),
+    ):
+        np.save(tmp_path / "wide.npy", np.zeros((2, 3)))
+        args = ["plan", "--model", tmp_path / "snn", *flags]
+        if "--states" not in flags:
+            args += ["--states", tmp_path / "states.npy"]
+        res = cli(*args, "--no-codegen")
+        assert res.returncode == 2 and message in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
