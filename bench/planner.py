@@ -10,7 +10,8 @@ compiled NLP (IPOPT) and keeps its best converged solution:
 - one cold start: the system's first goal and guess;
 - nearest neighbours (Tang & Hauser's NNOC): the solutions of the 1 and the k nearest training
   states (standardised; scikit-learn) as warm starts;
-- SNN and MoE top-1, MoE top-k (k = its experts): ``Planner`` (the model's guesses polished).
+- SNN and MoE top-1, MoE top-k (k = its experts), and top-k without the candidates the gate
+  gives less than ``--min-probability``: ``Planner`` (the model's guesses polished).
 
 Per method: the states within 0.1 % of the reference cost, the median and p95 latency per state
 (model query or neighbour search included), the median IPOPT iterations (all of a state's
@@ -63,6 +64,8 @@ def main(argv=None) -> int:
     ap.add_argument("--moe", default="moe-custom", help="MoE model id in RUN/models")
     ap.add_argument("--snn", default="snn", help="SNN model id in RUN/models")
     ap.add_argument("--neighbours", type=int, default=5, help="k of the k-NN warm start [5]")
+    ap.add_argument("--min-probability", type=float, default=0.02,
+                    help="the top-k row that skips candidates the gate gives less [0.02]")
     ap.add_argument("--out", type=Path, help="also write the table as JSON")
     args = ap.parse_args(argv)
     from sklearn.neighbors import NearestNeighbors
@@ -77,7 +80,9 @@ def main(argv=None) -> int:
     snn = load_model(args.run / "models" / args.snn)
     k_top = moe.n_experts_
     planners = {"snn": Planner(system, snn), f"{args.moe} top-1": Planner(system, moe),
-                f"{args.moe} top-{k_top}": Planner(system, moe, candidates=k_top)}
+                f"{args.moe} top-{k_top}": Planner(system, moe, candidates=k_top),
+                f"{args.moe} top-{k_top}, p >= {args.min_probability:g}": Planner(
+                    system, moe, candidates=k_top, min_probability=args.min_probability)}
     tr = planners["snn"].transcription
     conv = train.converged
     mean, std = train.P[conv].mean(axis=0), train.P[conv].std(axis=0) + 1e-12
@@ -127,12 +132,12 @@ def main(argv=None) -> int:
     base = results["multi-start online"]["median_ms"]
     print(f"{system.name}: {len(states)} validation states of {args.run}, reference: the "
           "dataset's cost (multi-start with neighbour sweeps)")
-    head = (f"{'method':<24}{'within 0.1 %':>14}{'median ms':>11}{'p95 ms':>9}"
+    head = (f"{'method':<32}{'within 0.1 %':>14}{'median ms':>11}{'p95 ms':>9}"
             f"{'median its':>12}{'latency / multi-start':>23}")
     print(head + "\n" + "-" * len(head))
     for name, r in results.items():
         r["latency_ratio"] = r["median_ms"] / base
-        print(f"{name:<24}{r['within']:>7}/{r['n']:<6}{r['median_ms']:>11.2f}{r['p95_ms']:>9.1f}"
+        print(f"{name:<32}{r['within']:>7}/{r['n']:<6}{r['median_ms']:>11.2f}{r['p95_ms']:>9.1f}"
               f"{r['median_iterations']:>12.0f}{r['latency_ratio']:>23.3f}")
     if args.out is not None:
         args.out.write_text(json.dumps({"system": system.name, "run": str(args.run),

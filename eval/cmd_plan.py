@@ -29,6 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--states", type=Path, metavar="FILE.npy", help="states, shape (n, nx)")
     p.add_argument("--candidates", type=int, default=1, metavar="K",
                    help="experts whose guesses warm start the solver, 1 .. the model's [1]")
+    p.add_argument("--min-probability", type=float, default=0.0, metavar="P",
+                   help="skip the candidates after the first whose gate probability is below P "
+                   "[0: polish every candidate]")
     p.add_argument("--out", type=Path, metavar="FILE.npz",
                    help="write the plans (z, cost, converged, goal, candidate, expert, "
                    "iterations, seconds, cold) here")
@@ -67,7 +70,8 @@ def cmd_plan(args) -> int:
                 from None
     if args.out is not None:
         args_.writable_file(args.out, "--out")
-    planner = Planner(system, model, candidates=args.candidates, codegen=not args.no_codegen)
+    planner = Planner(system, model, candidates=args.candidates,
+                      min_probability=args.min_probability, codegen=not args.no_codegen)
     states = planner.check_states(states)
     from tqdm import tqdm
 

@@ -52,13 +52,15 @@ class Planner:
             ``predict_top(P, k)`` gives its top-k experts' guesses).
         candidates: how many of the gate's most probable experts warm start the solver,
             1 … the model's experts (an SNN: 1).
+        min_probability: of those, the ones after the first whose gate probability is below
+            this are skipped (0: every candidate is polished).
         codegen: solve with the system's NLP compiled by gcc (cached per machine; falls back
             to CasADi's interpreted functions without a compiler).
         cold_fallback: run the system's cold starts when no guess converges.
     """
 
-    def __init__(self, system: System, model, *, candidates: int = 1, codegen: bool = True,
-                 cold_fallback: bool = True):
+    def __init__(self, system: System, model, *, candidates: int = 1,
+                 min_probability: float = 0.0, codegen: bool = True, cold_fallback: bool = True):
         from optimal_control.ocp import Transcription, compile_library
 
         n_in, n_out = getattr(model, "n_features_in_", None), getattr(model, "n_outputs_", None)
@@ -73,18 +75,28 @@ class Planner:
         if not (isinstance(candidates, int | np.integer) and 1 <= candidates <= most):
             raise TrajmoeError(f"candidates must be a whole number in [1, {most}] (the model's "
                                f"experts), got {candidates!r}")
+        if not (0.0 <= float(min_probability) <= 1.0):
+            raise TrajmoeError(f"min_probability must be in [0, 1], got {min_probability!r}")
         self.system, self.model, self.candidates = system, model, int(candidates)
+        self.min_probability = float(min_probability)
         self.cold_fallback = bool(cold_fallback)
         library = compile_library(system) if codegen else None
         self.transcription = Transcription(system, library=library)
 
     def guesses(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(experts (n, k), guesses (n, k, m))``: the model's candidates for each state."""
+        """``(experts (n, k), guesses (n, k, m))``: the model's candidates for each state, the
+        ones below ``min_probability`` (after the first) as NaN."""
         states = self.check_states(states)
-        if hasattr(self.model, "predict_top"):
-            return self.model.predict_top(states, self.candidates)
-        Z = np.asarray(self.model.predict(states), dtype=float)
-        return np.full((len(states), 1), -1), Z[:, None, :]
+        if not hasattr(self.model, "predict_top"):
+            Z = np.asarray(self.model.predict(states), dtype=float)
+            return np.full((len(states), 1), -1), Z[:, None, :]
+        experts, Z = self.model.predict_top(states, self.candidates)
+        if self.min_probability > 0 and self.candidates > 1:
+            proba = np.take_along_axis(self.model.predict_proba(states), experts, axis=1)
+            low = proba < self.min_probability
+            low[:, 0] = False
+            Z = np.where(low[..., None], np.nan, Z)
+        return experts, Z
 
     def plan(self, x0) -> Plan:
         """The plan of one state ``x0`` (nx,)."""

@@ -22,6 +22,12 @@ class Guesses:
     def predict(self, P):
         return np.repeat(self.Z[self.order[0]][None], len(np.atleast_2d(P)), axis=0)
 
+    def predict_proba(self, P):
+        proba = np.zeros((len(np.atleast_2d(P)), len(self.Z)))
+        proba[:, self.order] = np.linspace(0.9, 0.1, len(self.order)) / np.linspace(
+            0.9, 0.1, len(self.order)).sum()
+        return proba
+
     def predict_top(self, P, k):
         n = len(np.atleast_2d(P))
         experts = np.repeat(np.array(self.order[:k])[None], n, axis=0)
@@ -66,6 +72,9 @@ def test_top_two_finds_the_optimum_where_the_top_expert_is_of_the_wrong_class(pe
     assert two.converged and two.cost == pytest.approx(sols[best].cost, rel=1e-6)
     assert (two.candidate, two.expert, two.goal) == (1, 1, int(best))
     assert two.total_iterations > two.iterations and not two.cold and two.seconds > 0
+    # a second expert the gate gives 10 % is skipped below min_probability 0.2
+    confident = Planner(system, model, candidates=2, min_probability=0.2, codegen=False)
+    assert confident.plan(x0).cost == pytest.approx(one.cost, rel=1e-9)
 
 
 def test_no_converged_guess_falls_back_to_the_cold_starts(pendulum):
