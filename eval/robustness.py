@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.config import ExperimentConfig
-from eval.evaluation import Oracle, evaluate
+from eval.evaluation import Oracle
 from eval.experiment import (
     StageClock,
     check_config,
@@ -165,15 +165,12 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         for st, split, k, value, states in plan:
             physics, tr = perturb(system, tracker, {st.family.name: value}, state_scale=scale)
             bar.set_postfix_str(f"{st.family.name}={value:.3g}")
-            for name, (Z, rows, key) in sources.items():
-                idx = np.intersect1d(states, rows)
-                done = bar.n
-                cache = folder / "rollouts" / name / f"{st.family.name}-{split}-{k}.npz"
-                ev = evaluate(Oracle(Z[idx]), val.P[idx], tr, workers=cfg.workers, cache=cache,
-                              key={"validation": val.manifest_hash, "model": key,
-                                   "perturbation": {st.family.name: value}},
-                              progress=lambda n, d=done: bar.update(d + n - bar.n))
-                res = ev.rollouts
+            results = _perturbed_rollouts(
+                tr, sources, states, val, cfg.workers, folder / "rollouts",
+                f"{st.family.name}-{split}-{k}.npz",
+                {"validation": val.manifest_hash, "perturbation": {st.family.name: value}},
+                bar)
+            for name, (idx, res) in results.items():
                 per_value.append({
                     "source": name, "family": st.family.name, "split": split,
                     "value": value, "physics": physics.name, "tracker_effects": tr.effects(),
@@ -206,6 +203,45 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         print(f"\nwrote {folder / 'robustness.md'}, robustness.json, figures and .rrd "
               f"({seconds:.0f} s)")
     return report
+
+
+def _perturbed_rollouts(tracker, sources: dict, states: np.ndarray, val, workers: int,
+                        folder: Path, file: str, key: dict, bar) -> dict:
+    """``{source: (validation indices, RolloutResults)}`` of every source from its share of
+    ``states`` under ``tracker``: the cached ones read, the others in one batch (each
+    rollout's noise and pushes drawn by its validation index, so every source meets the same
+    ones), then cached per source (``folder/<source>/<file>``, keyed by ``key`` and the
+    source's)."""
+    from eval.evaluation import load_rollouts, save_rollouts, states_key
+
+    def cache(name):
+        return folder / name / file
+
+    out, todo = {}, []
+    for name, (Z, rows, source_key) in sources.items():
+        idx = np.intersect1d(states, rows)
+        full_key = {"tracker": tracker.settings(), "states": states_key(val.P[idx]),
+                    "success_tolerance": tracker.system.success_tolerance, **key,
+                    "model": source_key, "draws": "by validation index"}
+        res = load_rollouts(cache(name), full_key)
+        if res is None:
+            todo.append((name, idx, Z[idx], full_key))
+        else:
+            out[name] = (idx, res)
+            bar.update(len(idx))
+    if todo:
+        idx_all = np.concatenate([t[1] for t in todo])
+        done = bar.n
+        res = tracker.rollout_batch(val.P[idx_all], np.concatenate([t[2] for t in todo]),
+                                    workers=workers, draw_ids=idx_all,
+                                    progress=lambda n: bar.update(done + n - bar.n))
+        start = 0
+        for name, idx, _, full_key in todo:
+            part = res.select(np.arange(start, start + len(idx)))
+            start += len(idx)
+            save_rollouts(cache(name), part, full_key)
+            out[name] = (idx, part)
+    return {name: out[name] for name in sources}
 
 
 def _summarise(cfg, system, studies, nominal, per_value, names) -> dict:

@@ -310,12 +310,14 @@ class Tracker:
         return self.rollout_batch(np.atleast_2d(x0), np.atleast_2d(Z), workers=1, record=record)
 
     def rollout_batch(self, X0, Z, workers: int = 2, record: bool = False,
-                      chunk_size: int = 512, progress=None) -> RolloutResults:
+                      chunk_size: int = 512, progress=None, draw_ids=None) -> RolloutResults:
         """Rollouts from X0 (n, nx) tracking Z (n, m) (or one Z (m,) for all).
 
         ``workers`` threads step the simulations; ``record`` keeps the time series (memory:
         ~ n x (tf + settle) x rate x (2 nx + 2 nu + 1) x 8 bytes). ``progress(k)`` is called after
         every chunk with k = the number of rollouts finished so far (cumulative, up to n).
+        ``draw_ids`` (n,): the ids whose noise and external forces each rollout draws (default
+        its index): rollouts with the same id meet the same noise and pushes.
         """
         s = self.system
         X0 = np.atleast_2d(np.asarray(X0, dtype=float))
@@ -330,6 +332,9 @@ class Tracker:
         if Z.shape[0] != X0.shape[0]:
             raise ValueError(f"{X0.shape[0]} initial states but {Z.shape[0]} trajectory vectors")
         n = X0.shape[0]
+        draw_ids = np.arange(n) if draw_ids is None else np.asarray(draw_ids, dtype=np.int64)
+        if draw_ids.shape != (n,):
+            raise ValueError(f"draw_ids needs one id per rollout ({n}), got {draw_ids.shape}")
         workers = max(1, int(workers))
         if n == 0:
             return self._run_chunk(X0, Z, workers, record, np.arange(0))
@@ -347,7 +352,7 @@ class Tracker:
                    and (stop + 1 - start) * steps[order[stop]] <= self.MAX_CHUNK_STEPS):
                 stop += 1
             idx = order[start:stop]
-            parts.append(self._run_chunk(X0[idx], Z[idx], workers, record, idx))
+            parts.append(self._run_chunk(X0[idx], Z[idx], workers, record, draw_ids[idx]))
             if progress is not None:
                 progress(stop)
             start = stop
