@@ -159,7 +159,7 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     total = sum(len(np.intersect1d(states, rows)) for *_, states in plan
                 for _, rows, _ in sources.values())
     per_value = []
-    recorded = {name: [] for name in sources}  # failures: (tracker, row, label)
+    recorded = {name: [] for name in sources}  # failures: (tracker, x0, Z, row, label)
     with clock(f"perturbed rollouts ({len(studies)} families x 2 splits)"):
         bar = tqdm(total=total, desc="perturbed rollouts", unit="rollout", disable=quiet)
         for st, split, k, value, states in plan:
@@ -365,9 +365,10 @@ def _log_failures(path: Path, system, recorded: dict, per_source: int, seed: int
         if not items:
             continue
         pick = np.sort(rng.choice(len(items), size=min(per_source, len(items)), replace=False))
-        for i in pick:
-            tr, x0, Z, _, label = items[i]
-            parts.append(tr.rollout(x0, Z, record=True))
+        for i in pick:  # the same draws of noise and pushes as in the study
+            tr, x0, Z, row, label = items[i]
+            parts.append(tr.rollout_batch(x0[None], Z[None], workers=1, record=True,
+                                          draw_ids=[row]))
             labels.append(label)
     if not parts:
         return None

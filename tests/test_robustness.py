@@ -190,6 +190,12 @@ def test_a_study_end_to_end(tmp_path):
     parts = [p.replace("\\", "").split("/") for p in outcomes]
     assert parts and all(p[3].split("=")[0] in ("mass", "push") for p in parts)
     assert len(outcomes) <= 2 * 2  # failures_logged per source
+    # each failure re-simulated in its perturbed physics ends as it did in the study
+    for chunk in reader.store().stream():
+        if chunk.entity_path.endswith("/outcome"):
+            text = chunk.to_record_batch().to_pylist()[0]
+            reason = chunk.entity_path.rsplit("/", 2)[-2].split("_", 1)[1]
+            assert f"FAILURE ({reason})" in str(text), text
 
     t0 = time.perf_counter()
     again = run_robustness(cfg, out, quiet=True)
