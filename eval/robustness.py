@@ -145,7 +145,9 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     for mid, model in models.items():
         sources[mid] = (np.asarray(model.predict(val.P), dtype=float), studied, model.metadata_)
 
-    scale = np.std(val.P, axis=0)
+    # what an obs_noise fraction multiplies: each state's spread along the exact solutions
+    # (their knots; the initial states alone may hold no velocities)
+    scale = np.std(system.unpack(val.Z[conv])[0].reshape(-1, system.nx), axis=0)
     order = np.random.default_rng([cfg.seed, 24]).permutation(studied)
     plan = []  # (study, split, k, value, the states under it)
     for st in studies:

@@ -32,7 +32,8 @@ class Family:
     ``kind`` ``"edit"``: ``key`` is a ``System.variant`` keyword (``relative``: the value
     multiplies the nominal model's own, e.g. its timestep); ``"effect"``: ``key`` is a
     ``Tracker`` argument (latency in control periods, converted to whole physics steps;
-    observation noise as a fraction of each state's spread over the study's states).
+    observation noise as a fraction of each state's spread, which the study measures along
+    the exact solutions).
     """
 
     name: str
