@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +34,6 @@ from optimal_control.errors import TrajmoeError
 from optimal_control.registry import get_system
 from optimal_control.system import model_fingerprint
 from tracking.perturbations import (
-    FAMILIES,
     SPLITS,
     Family,
     check_ranges,
@@ -153,7 +153,7 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     for st in studies:
         for split in SPLITS[1:]:
             rng = np.random.default_rng([cfg.seed, list(SPLITS).index(split),
-                                         list(FAMILIES).index(st.family.name)])
+                                         zlib.crc32(st.family.name.encode())])
             values = split_values(st.in_range, st.extreme, split, grid=rs.grid,
                                   draws=rs.draws, rng=rng)
             for k, value in enumerate(values):
