@@ -42,7 +42,7 @@ from tracking.perturbations import (
     split_values,
 )
 
-__all__ = ["Study", "run_robustness", "study_families"]
+__all__ = ["Study", "run_robustness", "study_families", "study_plan"]
 
 
 @dataclass(frozen=True)
@@ -148,16 +148,7 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     # what an obs_noise fraction multiplies: each state's spread along the exact solutions
     # (their knots; the initial states alone may hold no velocities)
     scale = np.std(system.unpack(val.Z[conv])[0].reshape(-1, system.nx), axis=0)
-    order = np.random.default_rng([cfg.seed, 24]).permutation(studied)
-    plan = []  # (study, split, k, value, the states under it)
-    for st in studies:
-        for split in SPLITS[1:]:
-            rng = np.random.default_rng([cfg.seed, list(SPLITS).index(split),
-                                         zlib.crc32(st.family.name.encode())])
-            values = split_values(st.in_range, st.extreme, split, grid=rs.grid,
-                                  draws=rs.draws, rng=rng)
-            for k, value in enumerate(values):
-                plan.append((st, split, k, float(value), np.sort(order[k::len(values)])))
+    plan = study_plan(studies, studied, grid=rs.grid, draws=rs.draws, seed=cfg.seed)
     total = sum(len(np.intersect1d(states, rows)) for *_, states in plan
                 for _, rows, _ in sources.values())
     per_value = []
@@ -205,6 +196,24 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         print(f"\nwrote {folder / 'robustness.md'}, robustness.json, figures and .rrd "
               f"({seconds:.0f} s)")
     return report
+
+
+def study_plan(studies: list[Study], states: np.ndarray, *, grid: int, draws: int,
+               seed: int) -> list[tuple[Study, str, int, float, np.ndarray]]:
+    """``(study, split, k, value, states under it)`` of every value of every family and split:
+    the split's values (``split_values``, seeded by the family's name) with ``states`` dealt
+    among them (one seeded permutation), so each split holds every state once."""
+    order = np.random.default_rng([seed, 24]).permutation(states)
+    plan = []
+    for st in studies:
+        for split in SPLITS[1:]:
+            rng = np.random.default_rng([seed, list(SPLITS).index(split),
+                                         zlib.crc32(st.family.name.encode())])
+            values = split_values(st.in_range, st.extreme, split, grid=grid, draws=draws,
+                                  rng=rng)
+            for k, value in enumerate(values):
+                plan.append((st, split, k, float(value), np.sort(order[k::len(values)])))
+    return plan
 
 
 def _perturbed_rollouts(tracker, sources: dict, states: np.ndarray, val, workers: int,

@@ -115,7 +115,7 @@ def test_robustness_tables_are_checked_when_loaded(tmp_path, old, new, message):
 
 
 def test_a_systems_own_edits_are_families_and_unknown_ones_are_refused(tmp_path):
-    from eval.robustness import study_families
+    from eval.robustness import study_families, study_plan
 
     quad = get_system("quadrotor")
     text = TINY.replace('system = "pendulum"', 'system = "quadrotor"').replace(
@@ -123,8 +123,19 @@ def test_a_systems_own_edits_are_families_and_unknown_ones_are_refused(tmp_path)
     cfg = ExperimentConfig.load(_config(tmp_path, text.replace("[robustness.ranges]\n", "")
                                         .replace("push = { in_range = [0, 0.5], extreme = "
                                                  "[0, 3.0] }", "")))
-    thrust = study_families(cfg, quad)[1]
+    studies = study_families(cfg, quad)
+    thrust = studies[1]
     assert (thrust.family.name, thrust.in_range) == ("thrust_scale", (0.75, 1.25))
+    # every split of every family (the system's own too) holds each studied state once
+    states = np.arange(3, 40)
+    plan = study_plan(studies, states, grid=2, draws=3, seed=0)
+    for fam in ("mass", "thrust_scale"):
+        for split in ("in_range", "extreme"):
+            parts = [p[4] for p in plan if p[0].family.name == fam and p[1] == split]
+            assert len(parts) == 5
+            np.testing.assert_array_equal(np.sort(np.concatenate(parts)), states)
+    again = study_plan(studies, states, grid=2, draws=3, seed=0)
+    assert [p[3] for p in plan] == [p[3] for p in again]  # seeded
     physics, tr = perturb(quad, Tracker(quad), {"thrust_scale": 0.8})
     np.testing.assert_allclose(tr.model.actuator_gear[:, 2], 0.8)
     np.testing.assert_allclose(np.abs(tr.model.actuator_gear[:, 5]), 0.016)  # drag stays
