@@ -14,8 +14,9 @@ compiled NLP (IPOPT) and keeps its best converged solution:
   gives less than ``--min-probability``: ``Planner`` (the model's guesses polished).
 
 Per method: the states within 0.1 % of the reference cost, the median and p95 latency per state
-(model query or neighbour search included), the median IPOPT iterations (all of a state's
-solves), and the median latency against the multi-start's.
+(model query or neighbour search included; each method warmed up on the first state, untimed),
+the median IPOPT iterations (all of a state's solves), and the median latency against the
+multi-start's.
 
     python bench/planner.py --run runs/pendulum [--n 200] [--moe moe-custom] [--snn snn]
                             [--out planner.json]
@@ -118,6 +119,7 @@ def main(argv=None) -> int:
     results = {}
     for name, method in methods.items():
         cost, its, secs = np.empty(len(states)), np.empty(len(states)), np.empty(len(states))
+        method(states[0])  # warm up (first calls of the model and the solver), not timed
         for i, x0 in enumerate(tqdm(states, desc=name, unit="state", leave=False)):
             t0 = time.perf_counter()
             cost[i], its[i] = method(x0)
