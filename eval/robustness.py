@@ -40,6 +40,7 @@ from tracking.perturbations import (
     family,
     perturb,
     split_values,
+    variant_of,
 )
 
 __all__ = ["Study", "run_robustness", "study_families", "study_plan"]
@@ -62,33 +63,23 @@ def study_families(cfg: ExperimentConfig, system) -> list[Study]:
     nominal = model_fingerprint(system.model())
     out = []
     for name in cfg.robustness.families:
-        try:
-            fam = family(name, system)
-        except TrajmoeError as exc:
-            raise TrajmoeError(f"{cfg.source}: [robustness] {exc}") from None
         given = cfg.robustness.ranges.get(name, {})
         try:
+            fam = family(name, system)
             study = Study(fam, *check_ranges(fam, given.get("in_range", fam.in_range),
                                              given.get("extreme", fam.extreme)))
-            far = study.extreme[1] if study.extreme[1] != fam.nominal else study.extreme[0]
-            physics = _variant(system, fam, far) if fam.kind == "edit" else None
         except TrajmoeError as exc:
             raise TrajmoeError(f"{cfg.source}: [robustness] {exc}") from None
-        if physics is not None:
-            if model_fingerprint(physics.model()) == nominal:
-                raise TrajmoeError(f"{cfg.source}: [robustness] family {name!r} changes nothing "
-                                   f"in {system.name}'s model ({fam.description}: none there)")
+        far = study.extreme[1] if study.extreme[1] != fam.nominal else study.extreme[0]
+        try:
+            physics = variant_of(system, {name: far}) if fam.kind == "edit" else None
+        except TrajmoeError as exc:
+            raise TrajmoeError(f"{cfg.source}: [robustness] family {name!r}: {exc}") from None
+        if physics is not None and model_fingerprint(physics.model()) == nominal:
+            raise TrajmoeError(f"{cfg.source}: [robustness] family {name!r} changes nothing "
+                               f"in {system.name}'s model ({fam.description}: none there)")
         out.append(study)
     return out
-
-
-def _variant(system, fam: Family, value: float):
-    key = fam.key
-    value = value * float(system.model().opt.timestep) if fam.relative else value
-    try:
-        return system.variant(**{key: value})
-    except TrajmoeError as exc:
-        raise TrajmoeError(f"family {fam.name!r}: {exc}") from None
 
 
 def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
@@ -123,13 +114,13 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         nominal = {"oracle": experiment_rollouts(cfg, out, val, tracker, "oracle",
                                                  Oracle(val.Z[conv]), val.P[conv],
                                                  {"model": "oracle"}, quiet=quiet).rollouts}
-        models = {}
+        predicted = {}  # each model's trajectories of every validation state, and its key
         for spec in specs:
             model, _ = fit_or_load(spec, system, train, out / "models" / spec.id, cfg.seed)
-            models[spec.id] = model
-            nominal[spec.id] = experiment_rollouts(cfg, out, val, tracker, spec.id, model,
-                                                   val.P, {"model": model.metadata_},
-                                                   quiet=quiet).rollouts
+            ev = experiment_rollouts(cfg, out, val, tracker, spec.id, model, val.P,
+                                     {"model": model.metadata_}, quiet=quiet)
+            nominal[spec.id] = ev.rollouts
+            predicted[spec.id] = (ev.predictions, model.metadata_)
     studied = np.arange(len(val))
     if rs.states is not None and rs.states < len(val):
         studied = np.sort(np.random.default_rng([cfg.seed, 25]).choice(
@@ -137,13 +128,13 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     conv_rows = np.flatnonzero(conv)
     nominal["oracle"] = nominal["oracle"].select(
         np.searchsorted(conv_rows, np.intersect1d(studied, conv_rows)))
-    for mid in models:
+    for mid in predicted:
         nominal[mid] = nominal[mid].select(studied)
     # per source: its trajectories of every validation state, the states it tracks, its key
     sources = {"oracle": (np.where(conv[:, None], val.Z, np.nan),
                           np.intersect1d(studied, conv_rows), "oracle")}
-    for mid, model in models.items():
-        sources[mid] = (np.asarray(model.predict(val.P), dtype=float), studied, model.metadata_)
+    for mid, (Z, key) in predicted.items():
+        sources[mid] = (Z, studied, key)
 
     # what an obs_noise fraction multiplies: each state's spread along the exact solutions
     # (their knots; the initial states alone may hold no velocities)

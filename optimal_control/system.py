@@ -583,10 +583,10 @@ class System:
             else self.dynamics,
         )
         _check_variant_model(self.name, nominal, out.model(), edits)
-        for key, value in own.items():
-            if model_fingerprint(out.model()) == model_fingerprint(nominal):
-                raise SystemDefinitionError(f"system {self.name!r}: variant({key}={value}) did "
-                                            "not change the compiled model")
+        if own and model_fingerprint(out.model()) == model_fingerprint(nominal):
+            tag = ", ".join(f"{k}={v}" for k, v in own.items())
+            raise SystemDefinitionError(f"system {self.name!r}: variant({tag}) did not change "
+                                        "the compiled model")
         return out
 
     # -- labels and success ------------------------------------------------------------------

@@ -20,7 +20,7 @@ import numpy as np
 
 from optimal_control.errors import TrajmoeError
 
-__all__ = ["FAMILIES", "Family", "perturb", "split_values"]
+__all__ = ["FAMILIES", "Family", "perturb", "split_values", "variant_of"]
 
 SPLITS = ("nominal", "in_range", "extreme")
 
@@ -145,24 +145,33 @@ def split_values(in_range, extreme, split: str, *, grid: int, draws: int,
     return np.concatenate([at((np.arange(grid) + 0.5) / grid), at(rng.random(draws))])
 
 
-def perturb(system, tracker, values: dict[str, float], *, state_scale=None):
-    """``(physics system, tracker)`` under the perturbations ``values`` (``{family: value}``):
-    the model edits compiled into a variant of ``system`` whose model the returned tracker
-    simulates, the effects set on it (``state_scale`` (nx,): what an ``obs_noise`` fraction
-    multiplies). The planning model stays ``tracker``'s."""
-    edits, effects = {}, {}
+def variant_of(system, values: dict[str, float]):
+    """``system`` with the model edits among ``values`` (``{family: value}``) compiled into a
+    variant (``System.variant``); ``system`` itself when there are none."""
+    edits = {}
     for name, value in values.items():
         fam = family(name, system)
         if fam.kind == "edit":
             edits[fam.key] = value * float(system.model().opt.timestep) if fam.relative \
                 else value
-        elif fam.key == "obs_noise":
+    return system.variant(**edits) if edits else system
+
+
+def perturb(system, tracker, values: dict[str, float], *, state_scale=None):
+    """``(physics system, tracker)`` under the perturbations ``values`` (``{family: value}``):
+    the model edits compiled into a variant of ``system`` whose model the returned tracker
+    simulates, the effects set on it (``state_scale`` (nx,): what an ``obs_noise`` fraction
+    multiplies). The planning model stays ``tracker``'s."""
+    effects = {}
+    for name, value in values.items():
+        fam = family(name, system)
+        if fam.kind == "effect" and fam.key == "obs_noise":
             scale = np.ones(system.nx) if state_scale is None else np.asarray(state_scale)
             effects["obs_noise"] = value * scale
-        else:
+        elif fam.kind == "effect":
             effects[fam.key] = float(value)
-    physics = system.variant(**edits) if edits else system
-    out = tracker.replace(model=physics.model() if edits else None, **{
+    physics = variant_of(system, values)
+    out = tracker.replace(model=None if physics is system else physics.model(), **{
         k: v for k, v in effects.items() if k != "latency"})
     if "latency" in effects:  # control periods in the physics steps of the model run
         out = out.replace(latency=int(round(effects["latency"] * out.physics_per_control)))
