@@ -18,6 +18,8 @@ Layout (every table optional except ``system`` and ``[[models]]``)::
     [defaults.snn], [defaults.moe]   estimator parameters shared by the rows of that kind
     [[models]]  id, model ("snn" | "moe"), paper = {...}, labels (custom MoE: a labeling of the
                 system), k (MoE: experts), and any parameter of the estimator (``get_params()``)
+    [[planners]] id, model (a [[models]] row), candidates, min_probability, replan_every: the
+                row's guesses polished by the solver, tracked (and re-solved in MuJoCo)
 
 An unknown key anywhere is a TrajmoeError naming the key, the file and the nearest valid key.
 Every key with its default and meaning: docs/configs.md (``eval.config_reference`` writes it).
@@ -163,8 +165,8 @@ class RobustnessSettings:
         families: Perturbation families, each studied alone (``tracking.perturbations``:
             mass, damping, armature, frictionloss, gear, force_range, friction, timestep,
             latency, obs_noise, wind, push; or one of the system's ``model_edits``).
-        models: Ids of the ``[[models]]`` rows studied; default every row. The oracle (the
-            exact solutions, tracked) is always studied.
+        models: Ids of the ``[[models]]`` and ``[[planners]]`` rows studied; default every
+            ``[[models]]`` row. The oracle (the exact solutions, tracked) is always studied.
         grid: Values per split at the centres of equal parts of its range.
         draws: Seeded uniform random values per split, after the grid's.
         ranges: Per family, ``{ in_range = [lo, hi], extreme = [lo, hi] }`` replacing its
@@ -203,6 +205,32 @@ class ModelSpec:
 
 
 @dataclass(frozen=True)
+class PlannerSpec:
+    """[[planners]]: a row of the table whose trajectories are a model's guesses polished by
+    the system's NLP (``optimal_control.planner.Planner``), tracked by TVLQR; with
+    ``replan_every``, re-solved from the MuJoCo state during the rollout (the tracker's
+    replanning) and the new plan tracked.
+
+    Args:
+        id: Name of the row (unique among the rows and the planners).
+        model: The ``[[models]]`` row whose guesses warm start the solver.
+        candidates: The gate's most probable experts polished (1 … the model's experts; an
+            SNN: 1); the cheapest converged plan wins, the system's cold starts when none does.
+        min_probability: Candidates after the first whose gate probability is below this are
+            skipped.
+        replan_every: Seconds between re-solves of a plan in MuJoCo (warm started from the
+            rest of the plan and from the model's guesses at the state reached); unset: the
+            plan of the initial state is tracked to the end.
+    """
+
+    id: str
+    model: str
+    candidates: int = 1
+    min_probability: float = 0.0
+    replan_every: float | None = None
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """One experiment: a system, its datasets, the models (rows) and how they are judged.
 
@@ -210,6 +238,7 @@ class ExperimentConfig:
         system: A registered system (``trajmoe systems`` lists them) or a plugin file
             ``path/to/file.py:factory``.
         models: The ``[[models]]`` rows (at least one).
+        planners: The ``[[planners]]`` rows: a model's guesses polished, perhaps re-solved.
         seed: Seed of the datasets, the models and the ``.rrd``'s sample of rollouts.
         workers: Processes for datasets and training, threads for rollouts (``--workers``).
         data: The ``[data]`` table.
@@ -222,6 +251,7 @@ class ExperimentConfig:
 
     system: str
     models: tuple[ModelSpec, ...]
+    planners: tuple[PlannerSpec, ...] = ()
     seed: int = 0
     workers: int = 2
     data: DataSettings = DataSettings()
@@ -364,14 +394,55 @@ def parse(raw: dict, source: str) -> ExperimentConfig:
             raise TrajmoeError(f"{source}: {where}: labels applies to a custom MoE only "
                                f"(this one clusters by {spec.clustering!r})")
         models.append(spec)
+    planners = _planners_section(raw, source, seen)
     return ExperimentConfig(
-        system=raw["system"], models=tuple(models),
+        system=raw["system"], models=tuple(models), planners=planners,
         seed=_integer(raw, "seed", 0, source, 0), workers=_integer(raw, "workers", 2, source, 1),
         data=_data_section(raw, source), tracking=dict(tracking),
         rerun=_section(RerunSettings, raw, "rerun", source),
         report=_section(ReportSettings, raw, "report", source),
         rl=_rl_section(raw, source),
-        robustness=_robustness_section(raw, source, seen), source=source)
+        robustness=_robustness_section(raw, source, seen | {p.id for p in planners}),
+        source=source)
+
+
+def _planners_section(raw: dict, source: str, model_ids: set[str]) -> tuple[PlannerSpec, ...]:
+    """[[planners]], each row's keys, model and numbers checked before anything runs."""
+    rows = raw.get("planners", [])
+    if not isinstance(rows, list):
+        raise TrajmoeError(f"{source}: planners must be an array of tables ([[planners]])")
+    out, seen = [], set(model_ids)
+    names = [f.name for f in dataclasses.fields(PlannerSpec)]
+    for i, row in enumerate(rows):
+        where = f"{source}: [[planners]] entry {i + 1}"
+        if not isinstance(row, dict):
+            raise TrajmoeError(f"{where} must be a table")
+        check_keys(row, names, f"[[planners]] entry {i + 1}", source)
+        pid, mid = row.get("id"), row.get("model")
+        if not isinstance(pid, str) or not pid:
+            raise TrajmoeError(f"{where} needs an id")
+        if pid in seen:
+            raise TrajmoeError(f"{where}: id {pid!r} is already a row's")
+        seen.add(pid)
+        if mid not in model_ids:
+            raise TrajmoeError(f"{where} ({pid!r}): model must name a [[models]] row (rows: "
+                               f"{', '.join(sorted(model_ids))}), got {mid!r}")
+        spec = PlannerSpec(**row)
+        if not isinstance(spec.candidates, int) or isinstance(spec.candidates, bool) \
+                or spec.candidates < 1:
+            raise TrajmoeError(f"{where} ({pid!r}): candidates must be an integer >= 1, got "
+                               f"{spec.candidates!r}")
+        p = spec.min_probability
+        if not isinstance(p, int | float) or isinstance(p, bool) or not 0 <= p <= 1:
+            raise TrajmoeError(f"{where} ({pid!r}): min_probability must be in [0, 1], got "
+                               f"{p!r}")
+        every = spec.replan_every
+        if every is not None and (not isinstance(every, int | float) or isinstance(every, bool)
+                                  or not 0 < every < float("inf")):
+            raise TrajmoeError(f"{where} ({pid!r}): replan_every must be a positive number of "
+                               f"seconds, got {every!r}")
+        out.append(spec)
+    return tuple(out)
 
 
 def _data_section(raw: dict, source: str) -> DataSettings:

@@ -95,7 +95,7 @@ def _section(cls, heading: str, skip=()) -> list[str]:
     docs = docstring_args(cls)
     fields = [f for f in dataclasses.fields(cls) if f.name not in skip]
     summary = inspect.cleandoc(cls.__doc__ or "").split("\n\n")[0].replace("\n", " ")
-    summary = re.sub(r"^\[[\w.]+\]: ", "", _md(summary))  # the heading names the table
+    summary = re.sub(r"^\[\[?[\w.]+\]\]?: ", "", _md(summary))  # the heading names the table
     summary = summary[:1].upper() + summary[1:]
     return [f"## {heading}", "", summary, "",
             *_rows([f.name for f in fields], docs, {f.name: _default(f) for f in fields}), ""]
@@ -109,7 +109,7 @@ def missing_docs() -> list[str]:
 
     missing = []
     for cls in (C.ExperimentConfig, C.DataSettings, C.RerunSettings, C.ReportSettings,
-                C.RLSettings, C.RobustnessSettings):
+                C.RLSettings, C.RobustnessSettings, C.PlannerSpec):
         docs = docstring_args(cls)
         missing += [f"{cls.__name__}.{f.name}" for f in dataclasses.fields(cls)
                     if f.name != "source" and f.name not in docs]
@@ -220,6 +220,8 @@ def reference() -> str:
         keys = C.estimator_params(kind)
         lines += [f"### `{kind}` estimator parameters (`moe.{est.__name__}`)", "",
                   *_rows(keys, docstring_args(est), params), ""]
+    lines += _section(C.PlannerSpec, "`[[planners]]`: a model's guesses polished, perhaps "
+                      "re-solved")
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -26,6 +26,32 @@ class Oracle:
     Z: np.ndarray
 
 
+@dataclass(frozen=True)
+class Planned:
+    """A model's guesses polished by ``planner`` (an ``optimal_control.planner.Planner``), as
+    a source: the plan of each state tracked by TVLQR and, with ``replan_every`` (seconds),
+    re-solved from the MuJoCo state during the rollout (``Tracker(replanner=...)``)."""
+
+    planner: object
+    replan_every: float | None = None
+
+    def tracker(self, tracker):
+        """``tracker``, replanning with the planner when ``replan_every`` is set."""
+        if self.replan_every is None:
+            return tracker
+        return tracker.replace(replanner=self.planner, replan_every=self.replan_every)
+
+    def plan(self, states: np.ndarray, progress: Callable | None = None):
+        """``(Z (n, m), seconds (n,))``: the plans of ``states`` (NaN where none converged)
+        and the wall time of each."""
+        plans = self.planner.plan_batch(states, progress=progress)
+        return (np.array([p.z for p in plans], dtype=float),
+                np.array([p.seconds for p in plans], dtype=float))
+
+    def key(self) -> dict:
+        return {"planner": self.planner.settings(), "replan_every": self.replan_every}
+
+
 def huber(pred: np.ndarray, target: np.ndarray, delta: float = 1.0) -> float:
     """Huber loss in raw units, averaged over dimensions and samples (the authors' metric)."""
     d = np.abs(np.asarray(pred) - np.asarray(target))
@@ -62,17 +88,25 @@ def states_key(states: np.ndarray) -> str:
 def evaluate(source, states: np.ndarray, tracker, *, exact: np.ndarray | None = None,
              exact_mask: np.ndarray | None = None, cache: Path | None = None,
              key: dict | None = None, workers: int = 2, progress: Callable | None = None,
-             task=None) -> Evaluation:
+             task=None, planning_progress: Callable | None = None) -> Evaluation:
     """Rollouts of ``source`` from ``states`` (n, nx) in ``tracker``'s MuJoCo model.
 
     ``source``: an ``Oracle`` (its Z tracked by TVLQR), a fitted estimator (``predict(states)``
-    tracked by TVLQR) or a policy (``policy(obs, u_lower, u_upper) -> controls``, run on
-    ``task``, the system's RL task, through the same batched loop). ``exact`` (n, m) with
-    ``exact_mask`` (the converged rows): the metrics of the predictions against it. ``cache``:
-    an .npz reused when computed with the same tracker settings, states and ``key`` (which must
-    identify the source). ``progress(k)``: k rollouts done so far.
+    tracked by TVLQR), a ``Planned`` model (its plans tracked, perhaps re-solved) or a policy
+    (``policy(obs, u_lower, u_upper) -> controls``, run on ``task``, the system's RL task,
+    through the same batched loop). ``exact`` (n, m) with ``exact_mask`` (the converged rows):
+    the metrics of the predictions against it. ``cache``: an .npz reused when computed with the
+    same tracker settings, states and ``key`` (which must identify the source; a ``Planned``
+    source adds its planner's settings), and for a ``Planned`` source the plans are read back
+    from it. ``progress(k)``: k rollouts done so far; ``planning_progress(k)``: k states
+    planned.
     """
-    if isinstance(source, Oracle):
+    planned = isinstance(source, Planned)
+    if planned:
+        tracker = source.tracker(tracker)
+        key = {**(key or {}), **source.key()}
+        Z = None
+    elif isinstance(source, Oracle):
         Z = np.asarray(source.Z, dtype=float)
     elif hasattr(source, "predict"):
         Z = np.asarray(source.predict(states), dtype=float)
@@ -80,6 +114,14 @@ def evaluate(source, states: np.ndarray, tracker, *, exact: np.ndarray | None = 
         Z = None
 
     def run():
+        if planned:
+            Zp, seconds = source.plan(states, progress=planning_progress)
+            res = tracker.rollout_batch(states, Zp, workers=workers, progress=progress)
+            # the initial plan's time, then the re-solves'
+            res.plan_seconds = seconds + (0.0 if res.plan_seconds is None else res.plan_seconds)
+            if res.replans is None:
+                res.replans = np.zeros(len(res), dtype=np.int64)
+            return res
         if Z is None:
             return tracker.rollout_policy(source, states, task, workers=workers,
                                           progress=progress)
@@ -95,9 +137,12 @@ def evaluate(source, states: np.ndarray, tracker, *, exact: np.ndarray | None = 
         if res is None:
             res = run()
             save_rollouts(cache, res, full_key)
+    if planned:
+        Z = res.Z
     out = Evaluation(res, Z)
     if exact is not None and Z is not None:
-        m = slice(None) if exact_mask is None else exact_mask
+        m = np.isfinite(Z).all(axis=1)  # a planner's plan is NaN where none converged
+        m &= True if exact_mask is None else exact_mask
         out.validation_error = huber(Z[m], exact[m])
         out.mse = mse(Z[m], exact[m])
     return out
@@ -105,7 +150,7 @@ def evaluate(source, states: np.ndarray, tracker, *, exact: np.ndarray | None = 
 
 # -- the rollout cache -----------------------------------------------------------------------
 _RESULT_ARRAYS = ("final_state", "error", "success", "reason", "steps", "horizon", "x0", "Z",
-                  "tf", "returns")
+                  "tf", "returns", "replans", "plan_seconds")
 
 
 def save_rollouts(path: Path, res, key: dict) -> None:
@@ -138,10 +183,13 @@ def load_rollouts(path: Path, key: dict):
 
 
 # -- what goes into an .rrd --------------------------------------------------------------------
-def logged_rollouts(results: dict, *, failures: int, successes: int, seed: int):
+def logged_rollouts(results: dict, *, failures: int, successes: int, seed: int,
+                    trackers: dict | None = None, workers: int = 2):
     """(RolloutResults, labels) of every failure (a seeded sample of ``failures`` when more)
     and a seeded sample of ``successes`` per source, labelled ``<source>/<index>_<reason>``;
-    None when nothing is selected."""
+    None when nothing is selected. With ``trackers`` (per source), the selection is
+    re-simulated with its source's tracker and recorded (a replanning source's rollouts
+    replay only with its replanner)."""
     from tracking import RolloutResults
 
     rng = np.random.default_rng(seed)
@@ -153,7 +201,11 @@ def logged_rollouts(results: dict, *, failures: int, successes: int, seed: int):
         ok = np.flatnonzero(res.success)
         ok = rng.choice(ok, size=min(successes, len(ok)), replace=False) if len(ok) else ok
         idx = np.sort(np.concatenate([fail, ok]))
-        parts.append(res.select(idx))
+        part = res.select(idx)
+        if trackers is not None and len(idx):
+            part = trackers[name].rollout_batch(part.x0, part.Z, workers=workers, record=True)
+        if len(idx):
+            parts.append(part)
         labels += [f"{name}/{i:04d}_{res.reason[i]}" for i in idx]
     if not labels:
         return None

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.config import ExperimentConfig, ModelSpec
-from eval.evaluation import Evaluation, Oracle, evaluate, huber, logged_rollouts, mse
+from eval.evaluation import Evaluation, Oracle, Planned, evaluate, huber, logged_rollouts, mse
 from optimal_control.errors import TrajmoeError
 from optimal_control.registry import get_system
 from optimal_control.system import System
@@ -266,17 +266,51 @@ def experiment_rollouts(cfg: ExperimentConfig, out: Path, val, tracker, name: st
 
     bar = tqdm(total=len(states), desc=f"rollouts {name}", unit="rollout", disable=quiet,
                leave=False)
+    planning = None
+    if isinstance(source, Planned):
+        planning = tqdm(total=len(states), desc=f"planning {name}", unit="state",
+                        disable=quiet, leave=False)
 
-    def tick(k):
+    def tick(k, bar=bar):
         bar.update(k - bar.n)
 
     try:
         return evaluate(source, states, tracker, exact=val.Z, exact_mask=val.converged,
                         cache=out / "rollouts" / f"{name}.npz",
                         key={"validation": val.manifest_hash, **key},
-                        workers=cfg.workers, progress=tick)
+                        workers=cfg.workers, progress=tick,
+                        planning_progress=None if planning is None
+                        else lambda k: tick(k, planning))
     finally:
         bar.close()
+        if planning is not None:
+            planning.close()
+
+
+def planned_source(spec, system: System, model) -> Planned:
+    """The ``[[planners]]`` row ``spec`` over its fitted ``model``."""
+    from optimal_control.planner import Planner
+
+    return Planned(Planner(system, model, candidates=spec.candidates,
+                           min_probability=spec.min_probability), spec.replan_every)
+
+
+def planner_row(spec, ev: Evaluation, oracle_success: int) -> dict:
+    """The table row of a ``[[planners]]`` row's evaluation, with what its planning cost."""
+    res = ev.rollouts
+    return {
+        "id": spec.id, "validation_error": ev.validation_error, "mse": ev.mse,
+        "success": ev.n_success, "n": ev.n, "oracle_success": oracle_success,
+        "paper_validation_error": None, "paper_success": None, "paper_n": None,
+        "reasons": res.counts(), "fit_seconds": None, "classifier_accuracy": None,
+        "planner": {"model": spec.model, "candidates": spec.candidates,
+                    "min_probability": spec.min_probability,
+                    "replan_every": spec.replan_every,
+                    "re_solves_per_rollout": float(np.mean(res.replans)),
+                    "plan_seconds_per_rollout": float(np.mean(res.plan_seconds)),
+                    "plan_ms_per_control_step": float(
+                        1e3 * res.plan_seconds.sum() / max(int(res.steps.sum()), 1))},
+    }
 
 
 def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
@@ -291,6 +325,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         experiment_notes,
         figure_lines,
         format_table,
+        planner_lines,
         stage_table,
         write_stages,
         write_table,
@@ -347,6 +382,17 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
             own_class[spec.id] = model.predict_expert(val.P) == system.classes(val.Z)
             abs_error[spec.id] = np.abs(ev.predictions - val.Z).mean(axis=1)
 
+    trackers = {}  # the sources tracked by another tracker than the experiment's (replanning)
+    for spec in cfg.planners:
+        source = planned_source(spec, system, models[spec.model])
+        with clock(f"rollouts {spec.id}", f"planner {spec.id} (polishing {spec.model}'s "
+                   "guesses" + (f", re-solving every {spec.replan_every:g} s)"
+                                if spec.replan_every else ")")):
+            ev = rollouts(spec.id, source, val.P, {"model": models[spec.model].metadata_})
+        results[spec.id] = ev.rollouts
+        trackers[spec.id] = source.tracker(tracker)
+        rows.append(planner_row(spec, ev, oracle.n_success))
+
     if cfg.rl is not None:
         for region in cfg.rl.regions:
             with clock(f"ppo {region} (training and rollouts)"):
@@ -366,7 +412,9 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
             system.success_tolerance, out / "final_state_error.png"))
         tracked = {k: r for k, r in results.items() if r.Z.shape[1]}  # a policy: no reference
         logged = logged_rollouts(tracked, failures=cfg.rerun.failures_logged,
-                                 successes=cfg.rerun.successes_logged, seed=cfg.seed)
+                                 successes=cfg.rerun.successes_logged, seed=cfg.seed,
+                                 trackers={k: trackers.get(k, tracker) for k in tracked}
+                                 if trackers else None, workers=cfg.workers)
         if logged is not None:
             files["rrd"] = log_rollouts(out / f"{system.name}_rollouts.rrd", system, logged[0],
                                         labels=logged[1], tracker=tracker, workers=cfg.workers)
@@ -377,6 +425,8 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
                               gate_confidence=confidence, own_class=own_class,
                               abs_error=abs_error)
     notes = experiment_notes(cfg, system, train, models, result)
+    if cfg.planners:
+        notes += ["", *planner_lines(rows)]
     notes += ["", *figure_lines(files, out)]
     result.seconds = time.perf_counter() - t_start
     notes += ["", *stage_table(clock.rows, result.seconds, fits=rows)]

@@ -81,6 +81,32 @@ def write_table(rows: list[dict], out_dir: Path, name: str, *, title: str,
     return js, md
 
 
+def planner_lines(rows: list[dict]) -> list[str]:
+    """Markdown lines on the ``[[planners]]`` rows: what each polishes and how often it
+    re-solves, and what planning cost (none without such rows)."""
+    planned = [r for r in rows if r.get("planner")]
+    if not planned:
+        return []
+    lines = ["## Planners", "",
+             "A planner row's trajectories are its model's guesses polished by the system's NLP "
+             "(`optimal_control.planner.Planner`: the gate's top candidates warm start IPOPT, "
+             "the cheapest converged plan wins); with a replanning period the plan is re-solved "
+             "from the MuJoCo state as the rollout goes, warm started from the rest of the plan "
+             "and the model's guesses there. Planning time: wall seconds on one thread, the "
+             "initial plan and every re-solve, per rollout and per control period stepped.", "",
+             "| planner | model | candidates | re-solve every | re-solves per rollout | "
+             "planning per rollout (ms) | per control step (ms) | success |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in planned:
+        p = r["planner"]
+        every = "—" if p["replan_every"] is None else f"{p['replan_every']:g} s"
+        lines.append(f"| {r['id']} | {p['model']} | {p['candidates']} | {every} | "
+                     f"{p['re_solves_per_rollout']:.1f} | "
+                     f"{1e3 * p['plan_seconds_per_rollout']:.1f} | "
+                     f"{p['plan_ms_per_control_step']:.2f} | {r['success']}/{r['n']} |")
+    return lines
+
+
 def stage_table(stages: list[dict], total: float, fits: list[dict] = ()) -> list[str]:
     """Markdown lines: where the run's time went (wall and CPU per stage), then each row's
     fit time (recorded when the model was trained, possibly by an earlier run)."""

@@ -29,6 +29,7 @@ from eval.experiment import (
     experiment_rollouts,
     fit_all,
     fit_or_load,
+    planned_source,
 )
 from optimal_control.errors import TrajmoeError
 from optimal_control.registry import get_system
@@ -97,7 +98,9 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     check_config(cfg, system)
     studies = study_families(cfg, system)
     rs = cfg.robustness
-    specs = [s for s in cfg.models if not rs.models or s.id in rs.models]
+    planners = [p for p in cfg.planners if p.id in rs.models]
+    specs = [s for s in cfg.models if not rs.models or s.id in rs.models
+             or s.id in {p.model for p in planners}]
     tracker = cfg.tracker(system)
     out = Path(out)
     folder = out / "robustness"
@@ -114,13 +117,25 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         nominal = {"oracle": experiment_rollouts(cfg, out, val, tracker, "oracle",
                                                  Oracle(val.Z[conv]), val.P[conv],
                                                  {"model": "oracle"}, quiet=quiet).rollouts}
-        predicted = {}  # each model's trajectories of every validation state, and its key
+        # each source's trajectories of every validation state, its key and its Planned
+        # source when it replans (else None); the models the planners polish
+        predicted, models = {}, {}
         for spec in specs:
             model, _ = fit_or_load(spec, system, train, out / "models" / spec.id, cfg.seed)
             ev = experiment_rollouts(cfg, out, val, tracker, spec.id, model, val.P,
                                      {"model": model.metadata_}, quiet=quiet)
+            models[spec.id] = model
+            if not rs.models or spec.id in rs.models:
+                nominal[spec.id] = ev.rollouts
+                predicted[spec.id] = (ev.predictions, model.metadata_, None)
+        for spec in planners:
+            source = planned_source(spec, system, models[spec.model])
+            ev = experiment_rollouts(cfg, out, val, tracker, spec.id, source, val.P,
+                                     {"model": models[spec.model].metadata_}, quiet=quiet)
             nominal[spec.id] = ev.rollouts
-            predicted[spec.id] = (ev.predictions, model.metadata_)
+            predicted[spec.id] = (ev.predictions, {"model": models[spec.model].metadata_,
+                                                   **source.key()},
+                                  None if spec.replan_every is None else source)
     studied = np.arange(len(val))
     if rs.states is not None and rs.states < len(val):
         studied = np.sort(np.random.default_rng([cfg.seed, 25]).choice(
@@ -132,16 +147,16 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         nominal[mid] = nominal[mid].select(studied)
     # per source: its trajectories of every validation state, the states it tracks, its key
     sources = {"oracle": (np.where(conv[:, None], val.Z, np.nan),
-                          np.intersect1d(studied, conv_rows), "oracle")}
-    for mid, (Z, key) in predicted.items():
-        sources[mid] = (Z, studied, key)
+                          np.intersect1d(studied, conv_rows), "oracle", None)}
+    for mid, (Z, key, planned) in predicted.items():
+        sources[mid] = (Z, studied, key, planned)
 
     # what an obs_noise fraction multiplies: each state's spread along the exact solutions
     # (their knots; the initial states alone may hold no velocities)
     scale = np.std(system.unpack(val.Z[conv])[0].reshape(-1, system.nx), axis=0)
     plan = study_plan(studies, studied, grid=rs.grid, draws=rs.draws, seed=cfg.seed)
     total = sum(len(np.intersect1d(states, rows)) for *_, states in plan
-                for _, rows, _ in sources.values())
+                for _, rows, _, _ in sources.values())
     per_value = []
     recorded = {name: [] for name in sources}  # failures: (tracker, x0, Z, row, label)
     with clock(f"perturbed rollouts ({len(studies)} families x 2 splits)"):
@@ -154,13 +169,13 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
                 f"{st.family.name}-{split}-{k}.npz",
                 {"validation": val.manifest_hash, "perturbation": {st.family.name: value}},
                 bar)
-            for name, (idx, res) in results.items():
+            for name, (idx, res, used) in results.items():
                 per_value.append({
                     "source": name, "family": st.family.name, "split": split,
                     "value": value, "physics": physics.name, "tracker_effects": tr.effects(),
                     "n": len(res), "success": res.n_success, "reasons": res.counts()})
                 for i in np.flatnonzero(~res.success):
-                    recorded[name].append((tr, res.x0[i], res.Z[i], int(idx[i]),
+                    recorded[name].append((used, res.x0[i], res.Z[i], int(idx[i]),
                                            f"{name}/{st.family.name}={value:.4g}/"
                                            f"{int(idx[i]):04d}_{res.reason[i]}"))
         bar.close()
@@ -209,40 +224,42 @@ def study_plan(studies: list[Study], states: np.ndarray, *, grid: int, draws: in
 
 def _perturbed_rollouts(tracker, sources: dict, states: np.ndarray, val, workers: int,
                         folder: Path, file: str, key: dict, bar) -> dict:
-    """``{source: (validation indices, RolloutResults)}`` of every source from its share of
-    ``states`` under ``tracker``: the cached ones read, the others in one batch (each
-    rollout's noise and pushes drawn by its validation index, so every source meets the same
-    ones), then cached per source (``folder/<source>/<file>``, keyed by ``key`` and the
-    source's)."""
+    """``{source: (validation indices, RolloutResults, its tracker)}`` of every source from
+    its share of ``states`` under ``tracker`` (a replanning source: ``tracker`` replanning):
+    the cached ones read, the others in one batch per tracker (each rollout's noise and
+    pushes drawn by its validation index, so every source meets the same ones), then cached
+    per source (``folder/<source>/<file>``, keyed by ``key`` and the source's)."""
     from eval.evaluation import load_rollouts, save_rollouts, states_key
 
     def cache(name):
         return folder / name / file
 
-    out, todo = {}, []
-    for name, (Z, rows, source_key) in sources.items():
+    out, todo = {}, {}
+    for name, (Z, rows, source_key, planned) in sources.items():
         idx = np.intersect1d(states, rows)
-        full_key = {"tracker": tracker.settings(), "states": states_key(val.P[idx]),
+        used = tracker if planned is None else planned.tracker(tracker)
+        full_key = {"tracker": used.settings(), "states": states_key(val.P[idx]),
                     "success_tolerance": tracker.system.success_tolerance, **key,
                     "model": source_key, "draws": "by validation index"}
         res = load_rollouts(cache(name), full_key)
         if res is None:
-            todo.append((name, idx, Z[idx], full_key))
+            todo.setdefault(None if planned is None else name, (used, []))[1].append(
+                (name, idx, Z[idx], full_key))
         else:
-            out[name] = (idx, res)
+            out[name] = (idx, res, used)
             bar.update(len(idx))
-    if todo:
-        idx_all = np.concatenate([t[1] for t in todo])
+    for used, items in todo.values():
+        idx_all = np.concatenate([t[1] for t in items])
         done = bar.n
-        res = tracker.rollout_batch(val.P[idx_all], np.concatenate([t[2] for t in todo]),
-                                    workers=workers, draw_ids=idx_all,
-                                    progress=lambda n: bar.update(done + n - bar.n))
+        res = used.rollout_batch(val.P[idx_all], np.concatenate([t[2] for t in items]),
+                                 workers=workers, draw_ids=idx_all,
+                                 progress=lambda n, done=done: bar.update(done + n - bar.n))
         start = 0
-        for name, idx, _, full_key in todo:
+        for name, idx, _, full_key in items:
             part = res.select(np.arange(start, start + len(idx)))
             start += len(idx)
             save_rollouts(cache(name), part, full_key)
-            out[name] = (idx, part)
+            out[name] = (idx, part, used)
     return {name: out[name] for name in sources}
 
 

@@ -117,6 +117,31 @@ class Planner:
                 progress(i + 1)
         return out
 
+    def replan(self, states, warm) -> list[Plan]:
+        """Re-solves from ``states`` (n, nx) of rollouts under way: each from ``warm`` (n, m),
+        the rest of the plan it follows (candidate 0), and from the model's guesses (candidates
+        1 … k); no cold starts (a rollout whose re-solve fails keeps its plan). The replanner
+        of a ``tracking.Tracker``."""
+        t0 = time.perf_counter()
+        states = self.check_states(states)
+        warm = np.asarray(warm, dtype=float).reshape(len(states), -1)
+        experts, Z = self.guesses(states)
+        experts = np.concatenate([np.full((len(states), 1), -1), experts], axis=1)
+        Z = np.concatenate([warm[:, None], Z], axis=1)
+        share = (time.perf_counter() - t0) / len(states)  # the model's batch, per state
+        return [self._polish(x0, experts[i], Z[i], time.perf_counter() - share, cold=False)
+                for i, x0 in enumerate(states)]
+
+    def settings(self) -> dict:
+        """What its plans depend on: the model (its class and saved metadata), the candidates
+        and the solver."""
+        meta = getattr(self.model, "metadata_", {})
+        drop = ("fit_seconds", "dataset_dir")  # neither changes the model
+        return {"model": type(self.model).__name__,
+                "model_metadata": {k: meta[k] for k in sorted(meta) if k not in drop},
+                "candidates": self.candidates, "min_probability": self.min_probability,
+                "cold_fallback": self.cold_fallback, "solver": "ipopt"}
+
     # -----------------------------------------------------------------------------------------
     def check_states(self, states) -> np.ndarray:
         """``states`` as a float array (n >= 1, nx); TrajmoeError naming what is wrong."""
@@ -128,7 +153,7 @@ class Planner:
             raise TrajmoeError("states must be finite")
         return X
 
-    def _polish(self, x0, experts, Z, t0: float) -> Plan:
+    def _polish(self, x0, experts, Z, t0: float, cold: bool = True) -> Plan:
         tr, best, total = self.transcription, None, 0
         for rank, z in enumerate(Z):
             if not np.isfinite(z).all():
@@ -138,7 +163,7 @@ class Planner:
             total += r.iterations
             if r.converged and (best is None or r.cost < best[0].cost):
                 best = (r, goal, rank, int(experts[rank]))
-        cold = best is None and self.cold_fallback
+        cold = best is None and self.cold_fallback and cold
         if cold:
             for goal in range(len(self.system.ocp.goals)):
                 for guess in self.system.ocp.guesses:

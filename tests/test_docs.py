@@ -149,14 +149,16 @@ def test_the_config_reference_is_generated_from_the_schema():
     assert page.read_text(encoding="utf-8") == config_reference.reference(), (
         "docs/configs.md is stale: run `python -m eval.config_reference`")
     # every key the parser accepts is in it
-    from eval.config import ExperimentConfig, estimator_params
+    from eval.config import ExperimentConfig, PlannerSpec, estimator_params
     from optimal_control.system import TrackingSettings
 
     text = page.read_text(encoding="utf-8")
     keys = [f.name for f in dataclasses.fields(ExperimentConfig) if f.name != "source"]
     keys += [f.name for f in dataclasses.fields(TrackingSettings)]
     keys += [*estimator_params("snn"), *estimator_params("moe")]
-    tables = {"models", "data", "tracking", "rerun", "report", "rl", "robustness"}  # headings
+    keys += [f.name for f in dataclasses.fields(PlannerSpec)]
+    tables = {"models", "planners", "data", "tracking", "rerun", "report", "rl",
+              "robustness"}  # headings
     assert [k for k in keys if f"`{k}`" not in text and k not in tables] == []
     assert all(f"`[{t}]`" in text or f"`[[{t}]]`" in text for t in tables)
 

@@ -117,6 +117,28 @@ def sample_reference(system: System, model, Z: np.ndarray, dt: float, n_steps: n
     return xr, ur
 
 
+def shift_reference(system: System, Z: np.ndarray, elapsed, x_now: np.ndarray) -> np.ndarray:
+    """The rest of each trajectory vector after ``elapsed`` (n,) seconds, from the state
+    ``x_now`` (n, nx): N knots over [elapsed, tf] (states interpolated linearly, each interval's
+    control the one in force at its middle), tf - elapsed the new final time. A warm start of
+    a re-solve from where the rollout is."""
+    X, U, tf = system.unpack(np.atleast_2d(Z))
+    n, N, _ = X.shape
+    elapsed = np.broadcast_to(np.asarray(elapsed, dtype=float), (n,))
+    rest = tf - elapsed
+    h = tf / (N - 1)
+    rows = np.arange(n)[:, None]
+    t = elapsed[:, None] + rest[:, None] * np.linspace(0.0, 1.0, N)[None, :]
+    s = t / h[:, None]
+    k = np.clip(np.floor(s).astype(np.int64), 0, N - 2)
+    tau = np.clip(s - k, 0.0, 1.0)[..., None]
+    Xs = X[rows, k] + tau * (X[rows, k + 1] - X[rows, k])
+    Xs[:, 0] = x_now
+    mid = elapsed[:, None] + rest[:, None] * (np.arange(N - 1) + 0.5)[None, :] / (N - 1)
+    km = np.clip(np.floor(mid / h[:, None]).astype(np.int64), 0, N - 2)
+    return system.pack(Xs, U[rows, km], rest)
+
+
 # -- references from the planning model (for tests and benchmarks) -------------------------------
 def integrate_reference(system: System, x0: np.ndarray, U: np.ndarray, tf, substeps: int = 8):
     """Trajectory vectors of the planning model: knots from x0 (n, nx) under the piecewise-

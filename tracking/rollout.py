@@ -43,6 +43,7 @@ from tracking.reference import (
     check_references,
     nearest_equilibrium,
     sample_reference,
+    shift_reference,
 )
 
 REASONS = ("ok", "missed", "diverged", "nan", "collision", "invalid-reference",
@@ -96,6 +97,8 @@ class RolloutResults:
     settings: dict = field(default_factory=dict)
     returns: np.ndarray | None = None   # a policy's episode return (n,)
     reached: np.ndarray | None = None   # a policy's episode ended in the goal radius (n,)
+    replans: np.ndarray | None = None   # replanning: re-solves whose plan was taken (n,)
+    plan_seconds: np.ndarray | None = None  # replanning: wall seconds of the re-solves (n,)
 
     def __len__(self) -> int:
         return len(self.success)
@@ -190,6 +193,16 @@ class Tracker:
             perpendicular to gravity (in the x-y plane without gravity).
         push: one push per rollout: every body's velocity changed by this much (model units)
             over one control period, at a time drawn in [0, tf), in a drawn direction as wind's.
+        replanner: replanning (with ``replan_every``): every ``replan_every`` seconds of a plan
+            (rounded to whole control periods) the rollout's state as the feedback sees it is
+            re-solved from, ``replanner.replan(states, warm)`` (e.g. an
+            ``optimal_control.planner.Planner``) given the rest of the plan as a warm start
+            (``shift_reference``) and returning plans (``z``, ``converged``, ``seconds``); a
+            converged one ending by ``max_tf`` replaces the plan from that period on (its own
+            references and gains), else the plan goes on. No re-solve once less than one
+            replanning period of the plan is left. ``replanner.settings()`` names what its plans
+            depend on (the rollout cache's key).
+        replan_every: seconds between re-solves of a plan.
     """
 
     def __init__(self, system: System, control_rate: float | None = None,
@@ -197,7 +210,8 @@ class Tracker:
                  interpolation: str | None = None, substeps: int | None = None,
                  divergence_limit: float | None = None, max_tf: float | None = None, model=None,
                  latency: int | None = None, obs_noise=None, noise_seed: int | None = None,
-                 wind: float | None = None, push: float | None = None):
+                 wind: float | None = None, push: float | None = None, replanner=None,
+                 replan_every: float | None = None):
         # arguments left None take the system's defaults (``system.tracking``)
         d = system.tracking
         control_rate = d.control_rate if control_rate is None else control_rate
@@ -250,6 +264,17 @@ class Tracker:
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         self.wind, self.push = float(wind), float(push)
+        if (replanner is None) != (replan_every is None):
+            raise ValueError("replanning needs both a replanner and replan_every")
+        if replanner is not None:
+            if not (np.isfinite(replan_every) and replan_every > 0):
+                raise ValueError(f"replan_every must be a positive number of seconds, got "
+                                 f"{replan_every!r}")
+            if not (hasattr(replanner, "replan") and hasattr(replanner, "settings")):
+                raise ValueError("a replanner needs replan(states, warm) and settings()")
+        self.replanner = replanner
+        self.replan_periods = (None if replanner is None else
+                               max(1, int(round(replan_every / self.control_period))))
         self.u_lower = np.asarray(system.ocp.u_lower, dtype=float)
         self.u_upper = np.asarray(system.ocp.u_upper, dtype=float)
         self._planning: dict[int, PlanningModel] = {}
@@ -264,8 +289,14 @@ class Tracker:
             "settle_time": self.settle_time, "interpolation": self.interpolation,
             "substeps": self.substeps, "divergence_limit": self.divergence_limit,
             "max_tf": self.max_tf, "Q": self.Q.tolist(), "R": self.R.tolist(),
-            "Qf": self.Qf.tolist(), **self.effects(),
+            "Qf": self.Qf.tolist(), **self.effects(), **self._replanning(),
         }
+
+    def _replanning(self) -> dict:
+        if self.replanner is None:
+            return {}
+        return {"replan_every": self.replan_periods * self.control_period,
+                "replanner": self.replanner.settings()}
 
     def replace(self, **changes) -> Tracker:
         """A Tracker with these arguments changed and the others as this one's (``model``
@@ -275,8 +306,12 @@ class Tracker:
                     substeps=self.substeps, divergence_limit=self.divergence_limit,
                     max_tf=self.max_tf, model=self.model, latency=self.latency,
                     obs_noise=self.obs_noise, noise_seed=self.noise_seed, wind=self.wind,
-                    push=self.push)
+                    push=self.push, replanner=self.replanner,
+                    replan_every=None if self.replanner is None
+                    else self.replan_periods * self.control_period)
         args.update({k: v for k, v in changes.items() if not (k == "model" and v is None)})
+        if "replanner" in changes and changes["replanner"] is None:
+            args["replan_every"] = None
         new = Tracker(self.system, **args)
         if (new.control_period, new.substeps) == (self.control_period, self.substeps):
             new._planning = self._planning
@@ -463,6 +498,32 @@ class Tracker:
 
         return forces
 
+    def _references(self, Z: np.ndarray, n_steps: np.ndarray, workers: int):
+        """``(xr (n, J+1, nx), ur (n, J, nu), K (n, J, nu, nx))``: the references of the
+        trajectory vectors ``Z`` on the control grid over ``n_steps`` periods (tf, then the
+        settle equilibrium nearest to the final knot) and the TVLQR gains along them."""
+        s, dt = self.system, self.control_period
+        n, nx, nu = len(Z), s.nx, s.nu
+        plan = self.planning_model(workers)
+        Xk, U, tf = s.unpack(Z)
+        xe, ue = nearest_equilibrium(plan, Xk[:, -1], U[:, -1], self.u_lower, self.u_upper)
+        xe = np.where(np.isfinite(xe), xe, Xk[:, -1])
+        ue = np.where(np.isfinite(ue), ue, U[:, -1])
+        xr, ur = sample_reference(s, plan, Z, dt, np.maximum(n_steps, 1), xe, ue,
+                                  self.interpolation)
+        Jr = ur.shape[1]
+        # linearise along the reference; in the settle phase (the period starts after tf)
+        # every point of a rollout is its equilibrium: one evaluation each
+        moving = (np.arange(Jr)[None, :] * dt) <= tf[:, None] + 1e-12
+        A = np.empty((n, Jr, nx, nx))
+        B = np.empty((n, Jr, nx, nu))
+        _, A[moving], B[moving] = plan.discrete(xr[:, :Jr][moving], ur[moving])
+        _, Ae, Be = plan.discrete(xe, ue)
+        rows_s, cols_s = np.nonzero(~moving)
+        A[rows_s, cols_s] = Ae[rows_s]
+        B[rows_s, cols_s] = Be[rows_s]
+        return xr, ur, riccati(A, B, self.Q, self.R, self.Qf, n_steps)
+
     def _run_chunk(self, X0, Z, workers, record, rows) -> RolloutResults:
         s = self.system
         n, nx, nu = X0.shape[0], s.nx, s.nu
@@ -476,30 +537,10 @@ class Tracker:
         live = valid_ref & valid_x0
         Zs = np.where(live[:, None], Z, 0.0)
         Zs[~live, -1] = 1.0                       # a harmless placeholder for skipped rollouts
-        _, U, tf = s.unpack(Zs)
+        tf = s.unpack(Zs)[2]
         n_steps = np.where(live, np.ceil((tf + self.settle_time) / dt - 1e-9).astype(np.int64), 0)
         J = int(n_steps.max()) if n else 0
-
-        plan = self.planning_model(workers)
-        Xk, _, _ = s.unpack(Zs)
-        xe, ue = nearest_equilibrium(plan, Xk[:, -1], U[:, -1], self.u_lower, self.u_upper)
-        xe = np.where(np.isfinite(xe), xe, Xk[:, -1])
-        ue = np.where(np.isfinite(ue), ue, U[:, -1])
-        xr, ur = sample_reference(s, plan, Zs, dt, np.maximum(n_steps, 1), xe, ue,
-                                  self.interpolation)
-        Jr = ur.shape[1]
-        # linearise along the reference; in the settle phase (the period starts after tf)
-        # every point of a rollout is its equilibrium: one evaluation each
-        moving = (np.arange(Jr)[None, :] * dt) <= tf[:, None] + 1e-12
-        A = np.empty((n, Jr, nx, nx))
-        B = np.empty((n, Jr, nx, nu))
-        _, A[moving], B[moving] = plan.discrete(xr[:, :Jr][moving], ur[moving])
-        _, Ae, Be = plan.discrete(xe, ue)
-        rows_s, cols_s = np.nonzero(~moving)
-        A[rows_s, cols_s] = Ae[rows_s]
-        B[rows_s, cols_s] = Be[rows_s]
-        K = riccati(A, B, self.Q, self.R, self.Qf, n_steps)
-        del A, B
+        xr, ur, K = self._references(Zs, n_steps, workers)
 
         x0 = align_angles(s, np.where(live[:, None], X0, 0.0), xr[:, 0])
         final = np.full((n, nx), np.nan)
@@ -512,10 +553,66 @@ class Tracker:
         ids_all = np.flatnonzero(live)
         last = np.full((n, nx), np.nan)
         noise = self._observation_noise(rows, J + 1)
+        replanning = self.replanner is not None
+        if replanning:  # the plan each rollout follows, since which period, and its re-solves
+            current, since = Zs.copy(), np.zeros(n, dtype=np.int64)
+            replans, plan_seconds = np.zeros(n, dtype=np.int64), np.zeros(n)
+            most = int(np.ceil((self.max_tf + self.settle_time) / dt))
+
+        def tf_of(Zr):
+            return Zr[:, -1]
+
+        def grow(length: int) -> None:
+            """Room for periods up to ``length`` (a new plan ends later than the first)."""
+            nonlocal xr, ur, K, noise, J
+            if length <= J:
+                return
+            more = max(length, J + J // 2) - J
+            xr, ur, K = (np.concatenate([a, np.zeros((n, more) + a.shape[2:])], axis=1)
+                         for a in (xr, ur, K))
+            J += more
+            noise = self._observation_noise(rows, J + 1)  # the same draws, more of them
+            if record:
+                nonlocal states, controls, terr
+                states, controls, terr = (_pad(a, a.shape[1] + more)
+                                          for a in (states, controls, terr))
+
+        def replan(j, ids, seen):
+            """Re-solve the rollouts ``ids`` due at period j from the states they see; take
+            the converged plans that end by ``max_tf``."""
+            due = (j - since[ids] == self.replan_periods) & (
+                tf_of(current[ids]) - (j - since[ids]) * dt >= self.replan_periods * dt)
+            if not due.any():
+                return
+            ids, seen = ids[due], seen[due]
+            warm = shift_reference(s, current[ids], (j - since[ids]) * dt, seen)
+            plans = self.replanner.replan(seen, warm)
+            plan_seconds[ids] += [p.seconds for p in plans]
+            Znew = np.array([p.z for p in plans])
+            ok = (np.array([p.converged for p in plans], dtype=bool)
+                  & check_references(s, Znew, self.max_tf)
+                  & (j * dt + tf_of(Znew) <= self.max_tf))
+            since[ids] = j      # a failed re-solve is tried again one replanning period later
+            if not ok.any():
+                return
+            ids, Znew = ids[ok], Znew[ok]
+            horizon = np.ceil((tf_of(Znew) + self.settle_time) / dt - 1e-9).astype(np.int64)
+            grow(j + int(horizon.max()))
+            xr_new, ur_new, K_new = self._references(Znew, horizon, workers)
+            for r, i in enumerate(ids):
+                h = horizon[r]
+                xr[i, j:j + h + 1] = xr_new[r, :h + 1]
+                ur[i, j:j + h], K[i, j:j + h] = ur_new[r, :h], K_new[r, :h]
+            current[ids], n_steps[ids] = Znew, j + horizon
+            replans[ids] += 1
 
         def control(j, rows, x, warned):
             """TVLQR at period j: stop failed and finished rollouts, feedback for the rest."""
             ids = ids_all[rows]
+            if replanning and j > 0:
+                fine = ~warned & np.isfinite(x).all(axis=1) & (j < n_steps[ids])
+                seen = x if noise is None else x + noise[ids, j]
+                replan(j, ids[fine], seen[fine])
             e = x - xr[ids, j]
             bad_nan = ~np.isfinite(x).all(axis=1)
             bad_div = ~bad_nan & (np.abs(e).max(axis=1) > self.divergence_limit)
@@ -538,7 +635,8 @@ class Tracker:
             return u, go
 
         loop = closed_loop(self.model, s, x0[ids_all], ur[ids_all, 0], control,
-                           max_periods=J, nstep=self.physics_per_control, workers=workers,
+                           max_periods=most if replanning else J,
+                           nstep=self.physics_per_control, workers=workers,
                            delay=self.latency,
                            forces=self._external_forces(rows[ids_all], tf[ids_all]))
         final[ids_all], steps[ids_all] = last[ids_all], loop.steps
@@ -563,14 +661,16 @@ class Tracker:
             Z=np.array(Z), control_period=dt, tf=np.where(live, tf, np.nan),
             settings=self.settings(),
         )
+        if replanning:
+            res.replans, res.plan_seconds = replans, plan_seconds
         if record:
+            J = int(n_steps.max()) if n else 0
             res.time = np.arange(J + 1) * dt
-            res.states = states
-            res.controls = controls
+            res.states, res.controls = states[:, :J + 1], controls[:, :J]
             past = np.arange(J + 1)[None, :] > n_steps[:, None]
             rs = np.where(past[..., None] | ~live[:, None, None], np.nan, xr[:, :J + 1])
             rc = np.where(past[:, 1:, None] | ~live[:, None, None], np.nan, ur[:, :J])
-            res.ref_states, res.ref_controls, res.tracking_error = rs, rc, terr
+            res.ref_states, res.ref_controls, res.tracking_error = rs, rc, terr[:, :J + 1]
         return res
 
 
