@@ -392,6 +392,9 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         results[spec.id] = ev.rollouts
         trackers[spec.id] = source.tracker(tracker)
         rows.append(planner_row(spec, ev, oracle.n_success))
+        if strict is not None:
+            rows[-1].update(strict_tolerance=strict,
+                            success_strict=int(np.sum(ev.rollouts.error < strict)))
 
     if cfg.rl is not None:
         for region in cfg.rl.regions:
