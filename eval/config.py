@@ -165,8 +165,9 @@ class RobustnessSettings:
         families: Perturbation families, each studied alone (``tracking.perturbations``:
             mass, damping, armature, frictionloss, gear, force_range, friction, timestep,
             latency, obs_noise, wind, push; or one of the system's ``model_edits``).
-        models: Ids of the ``[[models]]`` and ``[[planners]]`` rows studied; default every
-            ``[[models]]`` row. The oracle (the exact solutions, tracked) is always studied.
+        models: Ids of the ``[[models]]`` and ``[[planners]]`` rows studied, and ``ppo-full``
+            (the ``[rl]`` policy of the validation states); default every ``[[models]]`` row.
+            The oracle (the exact solutions, tracked) is always studied.
         grid: Values per split at the centres of equal parts of its range.
         draws: Seeded uniform random values per split, after the grid's.
         ranges: Per family, ``{ in_range = [lo, hi], extreme = [lo, hi] }`` replacing its
@@ -395,15 +396,17 @@ def parse(raw: dict, source: str) -> ExperimentConfig:
                                f"(this one clusters by {spec.clustering!r})")
         models.append(spec)
     planners = _planners_section(raw, source, seen)
+    rl = _rl_section(raw, source)
+    # the PPO row of the validation states (region full) can be studied too
+    studied = seen | {p.id for p in planners} | (
+        {"ppo-full"} if rl is not None and "full" in rl.regions else set())
     return ExperimentConfig(
         system=raw["system"], models=tuple(models), planners=planners,
         seed=_integer(raw, "seed", 0, source, 0), workers=_integer(raw, "workers", 2, source, 1),
         data=_data_section(raw, source), tracking=dict(tracking),
         rerun=_section(RerunSettings, raw, "rerun", source),
         report=_section(ReportSettings, raw, "report", source),
-        rl=_rl_section(raw, source),
-        robustness=_robustness_section(raw, source, seen | {p.id for p in planners}),
-        source=source)
+        rl=rl, robustness=_robustness_section(raw, source, studied), source=source)
 
 
 def _planners_section(raw: dict, source: str, model_ids: set[str]) -> tuple[PlannerSpec, ...]:

@@ -208,10 +208,11 @@ class StageClock:
                        cpu_s=round(_cpu_seconds() - cpu, 1))
 
 
-def _ppo_row(cfg: ExperimentConfig, system: System, region: str, val, tracker, out: Path,
-             quiet: bool) -> tuple[Evaluation, dict]:
+def ppo_row(cfg: ExperimentConfig, system: System, region: str, val, tracker, out: Path,
+            quiet: bool) -> tuple[Evaluation, dict, object, dict]:
     """PPO trained (or resumed) on ``region`` and run from the validation states (region
-    ``full``) or the region's seeded states, through ``evaluate``: its table row."""
+    ``full``) or the region's seeded states, through ``evaluate``: ``(evaluation, table row,
+    the policy, the key of its rollouts)``."""
     from eval.rl import Policy, train
     from tracking.gym_env import TaskSpec, region_states
 
@@ -222,17 +223,17 @@ def _ppo_row(cfg: ExperimentConfig, system: System, region: str, val, tracker, o
     states = val.P if region == "full" else region_states(system, region, len(val), cfg.seed)
     identity = {k: policy.config.get(k) for k in ("system", "system_parts", "rl_task", "region",
                                                   "seed", "hyperparams")}
+    key = {"ppo": identity, "timesteps": policy.timesteps,
+           "states": "validation" if region == "full" else region}
     ev = evaluate(policy, states, tracker, task=TaskSpec.make(system), workers=cfg.workers,
-                  cache=out / "rollouts" / f"ppo-{region}.npz",
-                  key={"ppo": identity, "timesteps": policy.timesteps,
-                       "states": "validation" if region == "full" else region})
+                  cache=out / "rollouts" / f"ppo-{region}.npz", key=key)
     return ev, {
         "id": f"ppo-{region}", "validation_error": None, "mse": None,
         "success": ev.n_success, "n": ev.n, "paper_validation_error": None,
         "paper_success": None, "paper_n": None, "reasons": ev.rollouts.counts(),
         "fit_seconds": float(tr.config.get("wall_time", tr.wall_time)),
         "timesteps": tr.timesteps, "classifier_accuracy": None,
-    }
+    }, policy, key
 
 
 def experiment_datasets(cfg: ExperimentConfig, system: System, out: Path, clock: StageClock,
@@ -399,7 +400,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     if cfg.rl is not None:
         for region in cfg.rl.regions:
             with clock(f"ppo {region} (training and rollouts)"):
-                ev, row = _ppo_row(cfg, system, region, val, tracker, out, quiet)
+                ev, row, _, _ = ppo_row(cfg, system, region, val, tracker, out, quiet)
             results[row["id"]] = ev.rollouts
             rows.append({**row, "oracle_success": oracle.n_success if region == "full"
                          else None})

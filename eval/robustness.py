@@ -30,6 +30,7 @@ from eval.experiment import (
     fit_all,
     fit_or_load,
     planned_source,
+    ppo_row,
 )
 from optimal_control.errors import TrajmoeError
 from optimal_control.registry import get_system
@@ -117,8 +118,9 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         nominal = {"oracle": experiment_rollouts(cfg, out, val, tracker, "oracle",
                                                  Oracle(val.Z[conv]), val.P[conv],
                                                  {"model": "oracle"}, quiet=quiet).rollouts}
-        # each source's trajectories of every validation state, its key and its Planned
-        # source when it replans (else None); the models the planners polish
+        # each source's trajectories of every validation state, its key, and how it runs:
+        # None (tracked), its Planned source (replanning) or (policy, task); the models the
+        # planners polish
         predicted, models = {}, {}
         for spec in specs:
             model, _ = fit_or_load(spec, system, train, out / "models" / spec.id, cfg.seed)
@@ -136,6 +138,12 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
             predicted[spec.id] = (ev.predictions, {"model": models[spec.model].metadata_,
                                                    **source.key()},
                                   None if spec.replan_every is None else source)
+        if "ppo-full" in rs.models:
+            from tracking.gym_env import TaskSpec
+
+            ev, _, policy, key = ppo_row(cfg, system, "full", val, tracker, out, quiet)
+            nominal["ppo-full"] = ev.rollouts
+            predicted["ppo-full"] = (None, key, (policy, TaskSpec.make(system)))
     studied = np.arange(len(val))
     if rs.states is not None and rs.states < len(val):
         studied = np.sort(np.random.default_rng([cfg.seed, 25]).choice(
@@ -148,8 +156,8 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     # per source: its trajectories of every validation state, the states it tracks, its key
     sources = {"oracle": (np.where(conv[:, None], val.Z, np.nan),
                           np.intersect1d(studied, conv_rows), "oracle", None)}
-    for mid, (Z, key, planned) in predicted.items():
-        sources[mid] = (Z, studied, key, planned)
+    for mid, (Z, key, how) in predicted.items():
+        sources[mid] = (Z, studied, key, how)
 
     # what an obs_noise fraction multiplies: each state's spread along the exact solutions
     # (their knots; the initial states alone may hold no velocities)
@@ -174,7 +182,8 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
                     "source": name, "family": st.family.name, "split": split,
                     "value": value, "physics": physics.name, "tracker_effects": tr.effects(),
                     "n": len(res), "success": res.n_success, "reasons": res.counts()})
-                for i in np.flatnonzero(~res.success):
+                # a policy's episodes follow no reference: nothing to replay in the .rrd
+                for i in np.flatnonzero(~res.success) if res.Z.shape[1] else []:
                     recorded[name].append((used, res.x0[i], res.Z[i], int(idx[i]),
                                            f"{name}/{st.family.name}={value:.4g}/"
                                            f"{int(idx[i]):04d}_{res.reason[i]}"))
@@ -225,25 +234,33 @@ def study_plan(studies: list[Study], states: np.ndarray, *, grid: int, draws: in
 def _perturbed_rollouts(tracker, sources: dict, states: np.ndarray, val, workers: int,
                         folder: Path, file: str, key: dict, bar) -> dict:
     """``{source: (validation indices, RolloutResults, its tracker)}`` of every source from
-    its share of ``states`` under ``tracker`` (a replanning source: ``tracker`` replanning):
-    the cached ones read, the others in one batch per tracker (each rollout's noise and
-    pushes drawn by its validation index, so every source meets the same ones), then cached
-    per source (``folder/<source>/<file>``, keyed by ``key`` and the source's)."""
+    its share of ``states`` under ``tracker`` (a replanning source: ``tracker`` replanning; a
+    policy: its episodes, pushed within the oracle's tf of each state): the cached ones read,
+    the others in one batch per tracker (each rollout's noise and pushes drawn by its
+    validation index, so every source meets the same ones), then cached per source
+    (``folder/<source>/<file>``, keyed by ``key`` and the source's)."""
     from eval.evaluation import load_rollouts, save_rollouts, states_key
 
     def cache(name):
         return folder / name / file
 
     out, todo = {}, {}
-    for name, (Z, rows, source_key, planned) in sources.items():
+    for name, (Z, rows, source_key, how) in sources.items():
         idx = np.intersect1d(states, rows)
-        used = tracker if planned is None else planned.tracker(tracker)
+        policy = isinstance(how, tuple)
+        used = tracker if how is None or policy else how.tracker(tracker)
         full_key = {"tracker": used.settings(), "states": states_key(val.P[idx]),
                     "success_tolerance": tracker.system.success_tolerance, **key,
                     "model": source_key, "draws": "by validation index"}
         res = load_rollouts(cache(name), full_key)
+        if res is None and policy:
+            agent, task = how
+            tf = sources["oracle"][0][idx, -1]  # NaN where the oracle has none: the budget
+            res = used.rollout_policy(agent, val.P[idx], task, workers=workers, draw_ids=idx,
+                                      tf=tf)
+            save_rollouts(cache(name), res, full_key)
         if res is None:
-            todo.setdefault(None if planned is None else name, (used, []))[1].append(
+            todo.setdefault(None if how is None else name, (used, []))[1].append(
                 (name, idx, Z[idx], full_key))
         else:
             out[name] = (idx, res, used)

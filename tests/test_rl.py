@@ -296,6 +296,27 @@ def test_an_experiment_config_with_an_rl_table_adds_a_ppo_row(tmp_path, cli):
     again = run_experiment(cfg, tmp_path / "run", quiet=True)  # trained and evaluated: reused
     assert again.rows[-1]["success"] == ppo["success"]
     assert again.rows[-1]["fit_seconds"] == ppo["fit_seconds"]
+    # the PPO row in a robustness study: its episodes in the perturbed physics, cached
+    from eval.robustness import run_robustness
+
+    study_path = tmp_path / "study.toml"
+    study_path.write_text(RL_EXPERIMENT + """
+[robustness]
+models = ["ppo-full"]
+families = ["mass", "push"]
+grid = 1
+draws = 0
+[robustness.ranges]
+push = { in_range = [0, 0.5], extreme = [0, 3.0] }
+""")
+    study = ExperimentConfig.load(study_path)
+    report = run_robustness(study, tmp_path / "run", quiet=True)
+    assert report["sources"] == ["oracle", "ppo-full"]
+    assert report["splits"]["ppo-full"]["nominal"]["success"] == ppo["success"]
+    assert report["splits"]["ppo-full"]["extreme"]["n"] == 2 * 8
+    pushed = [r for r in report["per_value"] if r["source"] == "ppo-full" and r["family"] == "push"]
+    assert all(r["tracker_effects"]["push"] == r["value"] for r in pushed)
+    assert any((tmp_path / "run" / "robustness" / "rollouts" / "ppo-full").glob("push-*.npz"))
     path.write_text(RL_EXPERIMENT.replace("n_envs = 2", "n_envs = 2\nregions = [\"nope\"]"))
     res = cli("run", path, "--out", tmp_path / "bad")
     assert res.returncode == 2 and "unknown region 'nope'" in res.stderr

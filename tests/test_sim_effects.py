@@ -129,3 +129,36 @@ def test_bad_forces_are_refused():
     for effect in ({"wind": -1.0}, {"push": float("nan")}):
         with pytest.raises(ValueError, match=next(iter(effect))):
             Tracker(system, **effect)
+
+
+def test_a_policy_meets_the_same_effects_as_a_tracked_plan():
+    """rollout_policy: latency delays its controls, noise is what it observes (seeded per draw
+    id), a push moves the bodies; nominal episodes are unchanged by the machinery."""
+    from tracking.gym_env import TaskSpec
+
+    system = get_system("pendulum")
+    task = TaskSpec.make(system, max_steps=20)
+    X0 = system.parameters("validation", 6, seed=1)
+    seen = []
+
+    def policy(obs, lo, hi):
+        seen.append(np.array(obs))
+        return np.tanh(obs[:, :1])  # a smooth feedback of the observation
+
+    base = Tracker(system)
+    nominal = base.rollout_policy(policy, X0, task)
+    first = seen[0]
+    assert base.rollout_policy(policy, X0, task).final_state.tolist() == \
+        nominal.final_state.tolist()
+    for effect in ({"latency": 7}, {"obs_noise": 0.05}, {"push": 0.5}, {"wind": 0.2}):
+        tracker = base.replace(**effect)
+        seen.clear()
+        a = tracker.rollout_policy(policy, X0, task, draw_ids=np.arange(10, 16))
+        b = tracker.rollout_policy(policy, X0, task, draw_ids=np.arange(10, 16))
+        np.testing.assert_array_equal(a.final_state, b.final_state)  # seeded by draw id
+        assert np.abs(a.final_state - nominal.final_state).max() > 1e-4, effect
+        assert a.settings[next(iter(effect))] == tracker.effects()[next(iter(effect))]
+        if "obs_noise" in effect:  # the first observation is the state plus that noise
+            noise = tracker._observation_noise(np.arange(10, 16), 1)[:, 0]
+            np.testing.assert_allclose(seen[0], task.observe(X0 + noise))
+            assert not np.allclose(seen[0], first)

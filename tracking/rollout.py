@@ -397,8 +397,8 @@ class Tracker:
     # rollouts x control periods per chunk (~300 bytes each for a 4-state system)
     MAX_CHUNK_STEPS = 400_000
 
-    def rollout_policy(self, policy, X0, task, workers: int = 1,
-                       progress=None) -> RolloutResults:
+    def rollout_policy(self, policy, X0, task, workers: int = 1, progress=None,
+                       draw_ids=None, tf=None) -> RolloutResults:
         """Episodes of ``policy(obs (n, d), u_lower, u_upper) -> controls (n, nu)`` from each
         x0 in X0 (n, nx), on ``task`` (``tracking.gym_env.TaskSpec``: observation, reward,
         clipping, control period, step limit), through the same loop as the tracking.
@@ -409,6 +409,13 @@ class Tracker:
         an obstacle (``task.failure_reward``) or after ``task.max_steps`` periods. Success is
         ``system.succeeded`` on the final state; ``returns`` sums the task's rewards.
         ``progress(k)`` is called once at the end.
+
+        The tracker's simulation effects act as on a tracked rollout: the latency delays each
+        control, the policy observes the state with the observation noise, wind and a push act
+        on the bodies. ``draw_ids`` (n,): the ids whose noise and forces each episode draws
+        (default its index); ``tf`` (n,): the time within which the push comes (default the
+        episode's step limit; a study passes the oracle's tf of each state, so that the
+        policy is pushed when the tracked plans are).
         """
         s = self.system
         X0 = np.atleast_2d(np.asarray(X0, dtype=float))
@@ -419,6 +426,13 @@ class Tracker:
         reached = np.zeros(n, dtype=bool)
         bad = np.zeros(n, dtype=bool)
         u_prev = np.zeros((n, s.nu))
+        draw_ids = np.arange(n) if draw_ids is None else np.asarray(draw_ids, dtype=np.int64)
+        if draw_ids.shape != (n,):
+            raise ValueError(f"draw_ids needs one id per episode ({n}), got {draw_ids.shape}")
+        budget = task.max_steps * task.control_dt
+        tf = np.full(n, budget) if tf is None else np.where(
+            np.isfinite(tf), np.asarray(tf, dtype=float), budget)
+        noise = self._observation_noise(draw_ids, task.max_steps + 1)
 
         def control(j, ids, x, warned):
             go = np.ones(len(ids), dtype=bool)
@@ -429,12 +443,15 @@ class Tracker:
                 reached[ids] = hit & ~nan
                 bad[ids] = nan
                 go = ~(hit | nan)
-            u = task.clip(policy(task.observe(x[go]), self.u_lower, self.u_upper))
+            seen = x[go] if noise is None else x[go] + noise[ids[go], j]
+            u = task.clip(policy(task.observe(seen), self.u_lower, self.u_upper))
             u_prev[ids[go]] = u
             return u, go
 
         loop = closed_loop(self.model, s, X0, np.zeros((n, s.nu)), control,
-                           max_periods=task.max_steps, nstep=task.n_sub, workers=workers)
+                           max_periods=task.max_steps, nstep=task.n_sub, workers=workers,
+                           delay=self.latency,
+                           forces=self._external_forces(draw_ids, tf, task.control_dt))
         final = loop.final
         finite = np.isfinite(final).all(axis=1)
         err, ok = s.succeeded(np.where(finite[:, None], final, 0.0)) if n else (
@@ -453,7 +470,8 @@ class Tracker:
             horizon=np.full(n, task.max_steps, dtype=np.int64), x0=X0, Z=np.zeros((n, 0)),
             control_period=task.control_dt, tf=np.full(n, np.nan),
             settings={"policy": True, "control_dt": task.control_dt,
-                      "max_steps": task.max_steps}, returns=returns, reached=reached)
+                      "max_steps": task.max_steps, "model": self.model_fingerprint,
+                      **self.effects()}, returns=returns, reached=reached)
 
     # ------------------------------------------------------------------------------------------
     def _observation_noise(self, rows: np.ndarray, periods: int) -> np.ndarray | None:
@@ -465,10 +483,10 @@ class Tracker:
         return np.stack([np.random.default_rng(np.random.SeedSequence([self.noise_seed, int(i)]))
                          .normal(size=(periods, self.system.nx)) for i in rows]) * self.obs_noise
 
-    def _external_forces(self, rows: np.ndarray, tf: np.ndarray):
+    def _external_forces(self, rows: np.ndarray, tf: np.ndarray, period: float | None = None):
         """``forces(j, ids) -> (len(ids), nbody, 6)`` of rollouts ``rows`` (their indices in the
-        batch; ``ids`` index ``rows``) at control period j: the wind, plus the push in its
-        period; None without either."""
+        batch; ``ids`` index ``rows``) at control period j (of ``period`` seconds, default the
+        tracker's): the wind, plus the push in its period; None without either."""
         if not (self.wind or self.push):
             return None
         m = self.model
@@ -484,14 +502,15 @@ class Tracker:
                     + np.sin(2 * np.pi * draws[:, :1]) * e2)
         push_dir = (np.cos(2 * np.pi * draws[:, 1:2]) * e1
                     + np.sin(2 * np.pi * draws[:, 1:2]) * e2)
-        push_period = np.floor(draws[:, 2] * np.nan_to_num(tf) / self.control_period)
+        period = self.control_period if period is None else period
+        push_period = np.floor(draws[:, 2] * np.nan_to_num(tf) / period)
         mass = np.asarray(m.body_mass, dtype=float)
 
         def forces(j, ids):
             acc = self.wind * wind_dir[ids]
             if self.push:
                 acc = acc + (push_period[ids] == j)[:, None] * (
-                    self.push / self.control_period) * push_dir[ids]
+                    self.push / period) * push_dir[ids]
             out = np.zeros((len(ids), m.nbody, 6))
             out[:, :, :3] = mass[None, :, None] * acc[:, None, :]
             return out
