@@ -11,8 +11,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
+def _save(fig, path: Path, rect=None) -> Path:
+    fig.tight_layout(rect=rect)
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
@@ -285,7 +285,14 @@ def robustness_curves(report: dict, studies, path: Path, system_name: str) -> Pa
         ax.grid(alpha=0.3)
     for ax in axes.ravel()[n:]:
         ax.axis("off")
-    axes.ravel()[0].legend(fontsize=7, loc="lower left")
+    # the legend where it hides no curve: an empty panel, else below the panels
+    handles, labels = axes.ravel()[0].get_legend_handles_labels()
+    if n < rows * cols:
+        axes.ravel()[n].legend(handles, labels, fontsize=9, loc="center")
+    else:
+        fig.legend(handles, labels, fontsize=8, loc="lower center",
+                   ncol=min(len(labels), 6), bbox_to_anchor=(0.5, 0.0))
     fig.suptitle(f"{system_name}: success under perturbed physics (planned with the nominal "
                  "model)")
-    return _save(fig, path)
+    below = 0.0 if n < rows * cols else 0.06 * (1 + (len(labels) > 6)) / rows
+    return _save(fig, path, rect=(0, below, 1, 1))
