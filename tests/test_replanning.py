@@ -184,6 +184,9 @@ def test_planner_rows_in_an_experiment_and_a_study(tmp_path):
     logged = {c.entity_path.split("/")[2] for c in reader.store().stream()
               if c.entity_path.endswith("/outcome")}
     assert {"snn", "snn-polished", "snn-replan"} <= logged
+    texts = [str(c.to_record_batch().to_pylist()[0]) for c in reader.store().stream()
+             if c.entity_path.endswith("/outcome") and "/snn-replan/" in c.entity_path]
+    assert texts and all("re-solved" in t for t in texts)  # the replays replanned too
 
     report = run_robustness(cfg, out, quiet=True)
     assert report["sources"] == ["oracle", "snn-replan"]

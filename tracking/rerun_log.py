@@ -321,6 +321,9 @@ def _log_all(rec, system, model, res: RolloutResults, labels, poses, tracked):
                 f"(tolerance {system.success_tolerance})\n- x0: {x0}\n- final state: {fs}\n"
                 f"- tf (reference): {res.tf[i]:.4g} s; simulated {res.steps[i]} of "
                 f"{res.horizon[i]} control periods of {res.control_period:.4g} s\n")
+        if res.replans is not None and res.replans[i] >= 0:  # a replanning rollout
+            text += (f"- re-solved {res.replans[i]} times from the simulated state "
+                     f"({1e3 * res.plan_seconds[i]:.4g} ms of planning)\n")
         rec.log(f"{base}/outcome", rr.TextDocument(text, media_type="text/markdown"),
                 static=True)
         rec.log(f"{base}/success", rr.Scalars(1.0 if ok else 0.0), static=True)

@@ -97,7 +97,7 @@ class RolloutResults:
     settings: dict = field(default_factory=dict)
     returns: np.ndarray | None = None   # a policy's episode return (n,)
     reached: np.ndarray | None = None   # a policy's episode ended in the goal radius (n,)
-    replans: np.ndarray | None = None   # replanning: re-solves whose plan was taken (n,)
+    replans: np.ndarray | None = None   # replanning: re-solves taken (n,); -1: did not replan
     plan_seconds: np.ndarray | None = None  # replanning: wall seconds of the re-solves (n,)
 
     def __len__(self) -> int:
@@ -140,6 +140,11 @@ class RolloutResults:
                 out[f.name] = v
             elif f.name == "time":
                 out[f.name] = None if v is None else np.arange(J) * first.control_period
+            elif f.name in _REPLANNING and any(getattr(p, f.name) is not None for p in parts):
+                # a part that did not replan: -1 re-solves, NaN seconds
+                out[f.name] = np.concatenate([
+                    getattr(p, f.name) if getattr(p, f.name) is not None
+                    else np.full(len(p), _REPLANNING[f.name]) for p in parts])
             elif v is None:
                 out[f.name] = None
             elif f.name in ("states", "controls", "ref_states", "ref_controls",
@@ -154,6 +159,10 @@ class RolloutResults:
     def summary(self) -> str:
         c = ", ".join(f"{k} {v}" for k, v in sorted(self.counts().items()))
         return f"{self.system_name}: {self.n_success}/{len(self)} succeeded ({c})"
+
+
+#: the replanning fields of RolloutResults, with their value for rollouts that did not replan
+_REPLANNING = {"replans": -1, "plan_seconds": np.nan}
 
 
 def _pad(a: np.ndarray, length: int) -> np.ndarray:
