@@ -314,6 +314,12 @@ def planner_row(spec, ev: Evaluation, oracle_success: int) -> dict:
     }
 
 
+def _add_strict(row: dict, res, strict: float | None) -> None:
+    """The row's success at the report's stricter tolerance, when it has one."""
+    if strict is not None:
+        row.update(strict_tolerance=strict, success_strict=int(np.sum(res.error < strict)))
+
+
 def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
                    command: str | None = None) -> ExperimentResult:
     """Datasets -> the config's models -> validation rollouts (and the oracle's) -> the table
@@ -376,9 +382,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
             "fit_seconds": model.metadata_.get("fit_seconds"),
             "classifier_accuracy": getattr(model, "classifier_accuracy_", None),
         })
-        if strict is not None:
-            rows[-1].update(strict_tolerance=strict,
-                            success_strict=int(np.sum(ev.rollouts.error < strict)))
+        _add_strict(rows[-1], ev.rollouts, strict)
         if spec.labeling == "expert" and model.n_experts_ == system.n_experts:
             own_class[spec.id] = model.predict_expert(val.P) == system.classes(val.Z)
             abs_error[spec.id] = np.abs(ev.predictions - val.Z).mean(axis=1)
@@ -393,9 +397,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         results[spec.id] = ev.rollouts
         trackers[spec.id] = source.tracker(tracker)
         rows.append(planner_row(spec, ev, oracle.n_success))
-        if strict is not None:
-            rows[-1].update(strict_tolerance=strict,
-                            success_strict=int(np.sum(ev.rollouts.error < strict)))
+        _add_strict(rows[-1], ev.rollouts, strict)
 
     if cfg.rl is not None:
         for region in cfg.rl.regions:

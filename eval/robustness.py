@@ -124,10 +124,10 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
         predicted, models = {}, {}
         for spec in specs:
             model, _ = fit_or_load(spec, system, train, out / "models" / spec.id, cfg.seed)
-            ev = experiment_rollouts(cfg, out, val, tracker, spec.id, model, val.P,
-                                     {"model": model.metadata_}, quiet=quiet)
             models[spec.id] = model
-            if not rs.models or spec.id in rs.models:
+            if not rs.models or spec.id in rs.models:  # else only a planner's model
+                ev = experiment_rollouts(cfg, out, val, tracker, spec.id, model, val.P,
+                                         {"model": model.metadata_}, quiet=quiet)
                 nominal[spec.id] = ev.rollouts
                 predicted[spec.id] = (ev.predictions, model.metadata_, None)
         for spec in planners:

@@ -3,6 +3,7 @@
 
 import numpy as np
 import pytest
+from tiny_configs import TINY_PENDULUM, write_config
 
 from optimal_control import get_system
 from optimal_control.planner import Planner
@@ -99,23 +100,7 @@ def test_replanning_settings_are_checked(optimal):
         Tracker(system, replanner=object(), replan_every=0.5)
 
 
-TINY = """
-system = "pendulum"
-workers = 2
-[data]
-train_n = 60
-validation_n = 12
-[tracking]
-settle_time = 1.0
-[rerun]
-successes_logged = 1
-failures_logged = 2
-[[models]]
-id = "snn"
-model = "snn"
-hidden = [20]
-max_epochs = 20
-[[planners]]
+TINY = TINY_PENDULUM + """[[planners]]
 id = "snn-polished"
 model = "snn"
 [[planners]]
@@ -131,9 +116,7 @@ draws = 1
 
 
 def _config(tmp_path, text=TINY):
-    path = tmp_path / "tiny.toml"
-    path.write_text(text)
-    return path
+    return write_config(tmp_path, text)
 
 
 @pytest.mark.parametrize("old, new, message", [

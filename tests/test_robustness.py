@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from tiny_configs import TINY_PENDULUM, write_config
 
 from eval.config import ExperimentConfig
 from optimal_control import get_system
@@ -11,23 +12,7 @@ from optimal_control.errors import TrajmoeError
 from tracking import Tracker
 from tracking.perturbations import FAMILIES, check_ranges, perturb, split_values
 
-TINY = """
-system = "pendulum"
-workers = 2
-[data]
-train_n = 60
-validation_n = 12
-[tracking]
-settle_time = 1.0
-[rerun]
-successes_logged = 1
-failures_logged = 2
-[[models]]
-id = "snn"
-model = "snn"
-hidden = [20]
-max_epochs = 20
-[[models]]
+TINY = TINY_PENDULUM + """[[models]]
 id = "unstudied"
 model = "snn"
 hidden = [5]
@@ -91,9 +76,7 @@ def test_perturb_composes_edits_and_effects_on_the_nominal_planner():
 
 
 def _config(tmp_path, text=TINY):
-    path = tmp_path / "study.toml"
-    path.write_text(text)
-    return path
+    return write_config(tmp_path, text, "study.toml")
 
 
 @pytest.mark.parametrize("old, new, message", [

@@ -161,6 +161,14 @@ class RolloutResults:
         return f"{self.system_name}: {self.n_success}/{len(self)} succeeded ({c})"
 
 
+def _draw_ids(draw_ids, n: int) -> np.ndarray:
+    """The ids whose noise and forces n rollouts draw: ``draw_ids``, checked, or 0 … n-1."""
+    ids = np.arange(n) if draw_ids is None else np.asarray(draw_ids, dtype=np.int64)
+    if ids.shape != (n,):
+        raise ValueError(f"draw_ids needs one id per rollout ({n}), got {ids.shape}")
+    return ids
+
+
 #: the replanning fields of RolloutResults, with their value for rollouts that did not replan
 _REPLANNING = {"replans": -1, "plan_seconds": np.nan}
 
@@ -284,6 +292,9 @@ class Tracker:
         self.replanner = replanner
         self.replan_periods = (None if replanner is None else
                                max(1, int(round(replan_every / self.control_period))))
+        # the period re-solves come at: whole control periods
+        self.replan_every = (None if replanner is None
+                             else self.replan_periods * self.control_period)
         self.u_lower = np.asarray(system.ocp.u_lower, dtype=float)
         self.u_upper = np.asarray(system.ocp.u_upper, dtype=float)
         self._planning: dict[int, PlanningModel] = {}
@@ -304,8 +315,7 @@ class Tracker:
     def _replanning(self) -> dict:
         if self.replanner is None:
             return {}
-        return {"replan_every": self.replan_periods * self.control_period,
-                "replanner": self.replanner.settings()}
+        return {"replan_every": self.replan_every, "replanner": self.replanner.settings()}
 
     def replace(self, **changes) -> Tracker:
         """A Tracker with these arguments changed and the others as this one's (``model``
@@ -315,9 +325,7 @@ class Tracker:
                     substeps=self.substeps, divergence_limit=self.divergence_limit,
                     max_tf=self.max_tf, model=self.model, latency=self.latency,
                     obs_noise=self.obs_noise, noise_seed=self.noise_seed, wind=self.wind,
-                    push=self.push, replanner=self.replanner,
-                    replan_every=None if self.replanner is None
-                    else self.replan_periods * self.control_period)
+                    push=self.push, replanner=self.replanner, replan_every=self.replan_every)
         args.update({k: v for k, v in changes.items() if not (k == "model" and v is None)})
         if "replanner" in changes and changes["replanner"] is None:
             args["replan_every"] = None
@@ -376,9 +384,7 @@ class Tracker:
         if Z.shape[0] != X0.shape[0]:
             raise ValueError(f"{X0.shape[0]} initial states but {Z.shape[0]} trajectory vectors")
         n = X0.shape[0]
-        draw_ids = np.arange(n) if draw_ids is None else np.asarray(draw_ids, dtype=np.int64)
-        if draw_ids.shape != (n,):
-            raise ValueError(f"draw_ids needs one id per rollout ({n}), got {draw_ids.shape}")
+        draw_ids = _draw_ids(draw_ids, n)
         workers = max(1, int(workers))
         if n == 0:
             return self._run_chunk(X0, Z, workers, record, np.arange(0))
@@ -435,9 +441,7 @@ class Tracker:
         reached = np.zeros(n, dtype=bool)
         bad = np.zeros(n, dtype=bool)
         u_prev = np.zeros((n, s.nu))
-        draw_ids = np.arange(n) if draw_ids is None else np.asarray(draw_ids, dtype=np.int64)
-        if draw_ids.shape != (n,):
-            raise ValueError(f"draw_ids needs one id per episode ({n}), got {draw_ids.shape}")
+        draw_ids = _draw_ids(draw_ids, n)
         budget = task.max_steps * task.control_dt
         tf = np.full(n, budget) if tf is None else np.where(
             np.isfinite(tf), np.asarray(tf, dtype=float), budget)
@@ -587,9 +591,6 @@ class Tracker:
             replans, plan_seconds = np.zeros(n, dtype=np.int64), np.zeros(n)
             most = int(np.ceil((self.max_tf + self.settle_time) / dt))
 
-        def tf_of(Zr):
-            return Zr[:, -1]
-
         def grow(length: int) -> None:
             """Room for periods up to ``length`` (a new plan ends later than the first)."""
             nonlocal xr, ur, K, noise, J
@@ -609,7 +610,7 @@ class Tracker:
             """Re-solve the rollouts ``ids`` due at period j from the states they see; take
             the converged plans that end by ``max_tf``."""
             due = (j - since[ids] == self.replan_periods) & (
-                tf_of(current[ids]) - (j - since[ids]) * dt >= self.replan_periods * dt)
+                current[ids, -1] - (j - since[ids]) * dt >= self.replan_periods * dt)
             if not due.any():
                 return
             ids, seen = ids[due], seen[due]
@@ -619,12 +620,12 @@ class Tracker:
             Znew = np.array([p.z for p in plans])
             ok = (np.array([p.converged for p in plans], dtype=bool)
                   & check_references(s, Znew, self.max_tf)
-                  & (j * dt + tf_of(Znew) <= self.max_tf))
+                  & (j * dt + Znew[:, -1] <= self.max_tf))
             since[ids] = j      # a failed re-solve is tried again one replanning period later
             if not ok.any():
                 return
             ids, Znew = ids[ok], Znew[ok]
-            horizon = np.ceil((tf_of(Znew) + self.settle_time) / dt - 1e-9).astype(np.int64)
+            horizon = np.ceil((Znew[:, -1] + self.settle_time) / dt - 1e-9).astype(np.int64)
             grow(j + int(horizon.max()))
             xr_new, ur_new, K_new = self._references(Znew, horizon, workers)
             for r, i in enumerate(ids):
