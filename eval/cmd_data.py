@@ -59,6 +59,10 @@ def register(sub) -> None:
                    "other classes (one local minimum per class; default: the system's)")
     g.add_argument("--no-codegen", action="store_true",
                    help="do not compile the NLP functions with gcc (slower)")
+    g.add_argument("--no-preflight", action="store_true",
+                   help="skip the preflight: before a new run of 100 samples or more, 5 of its "
+                   "states are solved and their exact solutions tracked in MuJoCo (TVLQR, then "
+                   "re-solving), and the run stops with a diagnosis when they cannot be tracked")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     g.set_defaults(func=cmd_generate)
 
@@ -94,6 +98,7 @@ def cmd_generate(args) -> int:
         args.system, args.out, split=args.split, n=args.n, seed=args.seed,
         workers=args.workers, backend=args.backend, address=args.address,
         settings=generator_settings(args), progress=not args.quiet,
+        preflight=not args.no_preflight,
     )
     print(format_info(ds.info()))
     return 0

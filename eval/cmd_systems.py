@@ -127,6 +127,8 @@ def cmd_validate(args) -> int:
                     min(5, len(extra["failures"])) + min(5, len(extra["not_converged_samples"])))
                 if more > 0:
                     print(f"      ... and {more} more (--json lists them all)")
+                for line in extra.get("diagnosis", []):
+                    print(f"    {line}")
                 continue
             print(f"  {name}: {extra.get('summary', extra)}  {mark[extra.get('ok', True)]}")
         print("passed" if report.passed else "FAILED")

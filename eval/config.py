@@ -18,8 +18,9 @@ Layout (every table optional except ``system`` and ``[[models]]``)::
     [defaults.snn], [defaults.moe]   estimator parameters shared by the rows of that kind
     [[models]]  id, model ("snn" | "moe"), paper = {...}, labels (custom MoE: a labeling of the
                 system), k (MoE: experts), and any parameter of the estimator (``get_params()``)
-    [[planners]] id, model (a [[models]] row), candidates, min_probability, replan_every: the
-                row's guesses polished by the solver, tracked (and re-solved in MuJoCo)
+    [[planners]] id, model (a [[models]] row, or "oracle"), candidates, min_probability,
+                replan_every: the row's guesses polished by the solver, tracked (and re-solved
+                in MuJoCo)
 
 An unknown key anywhere is a TrajmoeError naming the key, the file and the nearest valid key.
 Every key with its default and meaning: docs/configs.md (``eval.config_reference`` writes it).
@@ -205,6 +206,9 @@ class ModelSpec:
         return self.params.get("labels", "expert") if self.clustering == "custom" else None
 
 
+ORACLE = "oracle"  # a [[planners]] row's model: the exact solutions
+
+
 @dataclass(frozen=True)
 class PlannerSpec:
     """[[planners]]: a row of the table whose trajectories are a model's guesses polished by
@@ -214,7 +218,9 @@ class PlannerSpec:
 
     Args:
         id: Name of the row (unique among the rows and the planners).
-        model: The ``[[models]]`` row whose guesses warm start the solver.
+        model: The ``[[models]]`` row whose guesses warm start the solver, or ``"oracle"``: the
+            exact solutions tracked and re-solved from the rest of the plan alone (the oracle
+            of a system that TVLQR alone cannot track; needs ``replan_every``).
         candidates: The gate's most probable experts polished (1 … the model's experts; an
             SNN: 1); the cheapest converged plan wins, the system's cold starts when none does.
         min_probability: Candidates after the first whose gate probability is below this are
@@ -427,10 +433,13 @@ def _planners_section(raw: dict, source: str, model_ids: set[str]) -> tuple[Plan
         if pid in seen:
             raise TrajmoeError(f"{where}: id {pid!r} is already a row's")
         seen.add(pid)
-        if mid not in model_ids:
+        if mid not in model_ids and mid != ORACLE:
             raise TrajmoeError(f"{where} ({pid!r}): model must name a [[models]] row (rows: "
-                               f"{', '.join(sorted(model_ids))}), got {mid!r}")
+                               f"{', '.join(sorted(model_ids))}) or be {ORACLE!r}, got {mid!r}")
         spec = PlannerSpec(**row)
+        if mid == ORACLE and spec.replan_every is None:
+            raise TrajmoeError(f"{where} ({pid!r}): an {ORACLE!r} planner needs replan_every "
+                               "(without it, it is the oracle's row)")
         if not isinstance(spec.candidates, int) or isinstance(spec.candidates, bool) \
                 or spec.candidates < 1:
             raise TrajmoeError(f"{where} ({pid!r}): candidates must be an integer >= 1, got "

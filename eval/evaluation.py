@@ -30,10 +30,13 @@ class Oracle:
 class Planned:
     """A model's guesses polished by ``planner`` (an ``optimal_control.planner.Planner``), as
     a source: the plan of each state tracked by TVLQR and, with ``replan_every`` (seconds),
-    re-solved from the MuJoCo state during the rollout (``Tracker(replanner=...)``)."""
+    re-solved from the MuJoCo state during the rollout (``Tracker(replanner=...)``).
+    ``plans`` (n, m): the initial plans given instead of the planner's (the oracle's exact
+    solutions, re-solved by a ``Planner(system, None)``)."""
 
     planner: object
     replan_every: float | None = None
+    plans: np.ndarray | None = None
 
     def tracker(self, tracker):
         """``tracker``, replanning with the planner when ``replan_every`` is set."""
@@ -44,12 +47,19 @@ class Planned:
     def plan(self, states: np.ndarray, progress: Callable | None = None):
         """``(Z (n, m), seconds (n,))``: the plans of ``states`` (NaN where none converged)
         and the wall time of each."""
+        if self.plans is not None:
+            if progress is not None:
+                progress(len(states))
+            return np.asarray(self.plans, dtype=float), np.zeros(len(states))
         plans = self.planner.plan_batch(states, progress=progress)
         return (np.array([p.z for p in plans], dtype=float),
                 np.array([p.seconds for p in plans], dtype=float))
 
     def key(self) -> dict:
-        return {"planner": self.planner.settings(), "replan_every": self.replan_every}
+        key = {"planner": self.planner.settings(), "replan_every": self.replan_every}
+        if self.plans is not None:
+            key["plans"] = hashlib.sha256(np.ascontiguousarray(self.plans, float)).hexdigest()
+        return key
 
 
 def huber(pred: np.ndarray, target: np.ndarray, delta: float = 1.0) -> float:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.config import ExperimentConfig, ModelSpec
+from eval.config import ORACLE, ExperimentConfig, ModelSpec
 from eval.evaluation import Evaluation, Oracle, Planned, evaluate, huber, logged_rollouts, mse
 from optimal_control.errors import TrajmoeError
 from optimal_control.registry import get_system
@@ -288,12 +288,42 @@ def experiment_rollouts(cfg: ExperimentConfig, out: Path, val, tracker, name: st
             planning.close()
 
 
-def planned_source(spec, system: System, model) -> Planned:
-    """The ``[[planners]]`` row ``spec`` over its fitted ``model``."""
+def planned_source(spec, system: System, models: dict, exact: np.ndarray) -> Planned:
+    """The ``[[planners]]`` row ``spec`` over its fitted model in ``models``, or over the
+    ``exact`` solutions for an ``"oracle"`` row."""
     from optimal_control.planner import Planner
 
-    return Planned(Planner(system, model, candidates=spec.candidates,
+    if spec.model == ORACLE:
+        return Planned(Planner(system, None), spec.replan_every, plans=exact)
+    return Planned(Planner(system, models[spec.model], candidates=spec.candidates,
                            min_probability=spec.min_probability), spec.replan_every)
+
+
+def planner_key(spec, models: dict) -> dict:
+    """What a ``[[planners]]`` row's rollouts depend on beside the planner's settings."""
+    return {"model": ORACLE if spec.model == ORACLE else models[spec.model].metadata_}
+
+
+#: missed oracle rollouts diagnosed in a report (re-run recorded)
+DIAGNOSED_MISSES = 20
+
+
+def oracle_misses(system: System, tracker, P, Z, res, workers: int) -> list[str]:
+    """Markdown lines on why the oracle missed where it did (none when it did not): the first
+    ``DIAGNOSED_MISSES`` missed rollouts re-run recorded and diagnosed
+    (``tracking.physics_check.diagnose``)."""
+    from tracking.physics_check import diagnose, diagnosis_lines
+
+    missed = np.flatnonzero(~res.success)
+    if not len(missed):
+        return []
+    pick = missed[:DIAGNOSED_MISSES]
+    rec = tracker.rollout_batch(P[pick], Z[pick], workers=workers, record=True)
+    lines = diagnosis_lines(system, diagnose(system, P[pick], Z[pick], rec))
+    return ["## Why the oracle missed", "",
+            f"The oracle missed {len(missed)} of {len(res)} rollouts; the first {len(pick)}, "
+            "re-run and diagnosed (`tracking.physics_check.diagnose`):", "",
+            *[f"- {line.strip()}" for line in lines]]
 
 
 def planner_row(spec, ev: Evaluation, oracle_success: int) -> dict:
@@ -389,11 +419,12 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
 
     trackers = {}  # the sources tracked by another tracker than the experiment's (replanning)
     for spec in cfg.planners:
-        source = planned_source(spec, system, models[spec.model])
-        with clock(f"rollouts {spec.id}", f"planner {spec.id} (polishing {spec.model}'s "
-                   "guesses" + (f", re-solving every {spec.replan_every:g} s)"
-                                if spec.replan_every else ")")):
-            ev = rollouts(spec.id, source, val.P, {"model": models[spec.model].metadata_})
+        source = planned_source(spec, system, models, val.Z)
+        what = ("the exact solutions" if spec.model == ORACLE
+                else f"polishing {spec.model}'s guesses")
+        with clock(f"rollouts {spec.id}", f"planner {spec.id} ({what}" + (
+                f", re-solving every {spec.replan_every:g} s)" if spec.replan_every else ")")):
+            ev = rollouts(spec.id, source, val.P, planner_key(spec, models))
         results[spec.id] = ev.rollouts
         trackers[spec.id] = source.tracker(tracker)
         rows.append(planner_row(spec, ev, oracle.n_success))
@@ -433,6 +464,11 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     notes = experiment_notes(cfg, system, train, models, result)
     if cfg.planners:
         notes += ["", *planner_lines(rows)]
+    with clock("diagnosis of the oracle's misses"):
+        why = oracle_misses(system, tracker, val.P[conv], val.Z[conv], oracle.rollouts,
+                            cfg.workers)
+    if why:
+        notes += ["", *why]
     notes += ["", *figure_lines(files, out)]
     result.seconds = time.perf_counter() - t_start
     notes += ["", *stage_table(clock.rows, result.seconds, fits=rows)]

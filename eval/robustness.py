@@ -30,6 +30,7 @@ from eval.experiment import (
     fit_all,
     fit_or_load,
     planned_source,
+    planner_key,
     ppo_row,
 )
 from optimal_control.errors import TrajmoeError
@@ -131,11 +132,11 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
                 nominal[spec.id] = ev.rollouts
                 predicted[spec.id] = (ev.predictions, model.metadata_, None)
         for spec in planners:
-            source = planned_source(spec, system, models[spec.model])
+            source = planned_source(spec, system, models, val.Z)
             ev = experiment_rollouts(cfg, out, val, tracker, spec.id, source, val.P,
-                                     {"model": models[spec.model].metadata_}, quiet=quiet)
+                                     planner_key(spec, models), quiet=quiet)
             nominal[spec.id] = ev.rollouts
-            predicted[spec.id] = (ev.predictions, {"model": models[spec.model].metadata_,
+            predicted[spec.id] = (ev.predictions, {**planner_key(spec, models),
                                                    **source.key()},
                                   None if spec.replan_every is None else source)
         if "ppo-full" in rs.models:

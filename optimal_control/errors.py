@@ -25,3 +25,7 @@ class SystemDefinitionError(TrajmoeError):
 
 class PluginError(TrajmoeError):
     """A plugin could not be loaded (import error, factory raising, not a System)."""
+
+
+class PreflightError(TrajmoeError):
+    """The preflight of a long run found that even the exact solutions cannot be tracked."""

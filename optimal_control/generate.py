@@ -28,7 +28,7 @@ import numpy as np
 from optimal_control import dataset as ds_mod
 from optimal_control import solve
 from optimal_control.dataset import DatasetError, write_arrays
-from optimal_control.errors import TrajmoeError
+from optimal_control.errors import PreflightError, TrajmoeError
 from optimal_control.files import TMP_PREFIX, atomic_path, atomic_write_json, package_versions
 from optimal_control.ocp import COLD_OPTIONS, WARM_OPTIONS
 from optimal_control.system import FILL_MODES
@@ -38,6 +38,8 @@ DEFAULT_PER_CLASS = 2  # candidates per expert class in the fill and sweeps of l
 STATE_KEYS = ("z", "lam_x", "lam_g", "cost", "goal", "start", "converged", "source_sweep",
               "source_neighbour", "changed", "n_warm", "warm_iterations", "warm_failed",
               "warm_time", "start_status", "start_iterations", "start_cost", "start_time")
+# a new run of at least this many samples is preflighted (a few of its states solved and tracked)
+PREFLIGHT_MIN_N = 100
 # what a manifest's "versions" records, beside Python
 DATASET_PACKAGES = ("trajmoe", "casadi", "mujoco", "numpy", "scipy", "pyarrow", "scikit-learn")
 
@@ -192,7 +194,8 @@ class _Progress:
 
 def generate(spec: str, out: str, *, split: str = "train", n: int | None = None, seed: int = 0,
              workers: int | None = 1, backend: str = "local", address: str | None = None,
-             settings: GeneratorSettings | None = None, progress: bool = True, **search):
+             settings: GeneratorSettings | None = None, progress: bool = True,
+             preflight: bool = True, **search):
     """Generate (or resume, or find complete) the dataset of system ``spec`` into ``out``.
 
     ``settings``: how every sample's optimum is searched for (``GeneratorSettings``; by default
@@ -204,6 +207,10 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     warm from it (``fill``, ``fill_neighbours``), then neighbour sweeps (``neighbours``,
     ``max_sweeps``, ``per_class``, ``smooth``) and, with ``recheck`` classes, a recheck and
     sweeps again: ``GeneratorSettings`` has each one's meaning.
+
+    ``preflight``: before a new run of at least ``PREFLIGHT_MIN_N`` samples, solve and track
+    a few of its states (``tracking.physics_check.preflight``) and stop with the diagnosis,
+    writing nothing, when even their exact solutions cannot be tracked (PreflightError).
 
     Returns the loaded Dataset. Raises TrajmoeError for user errors (unknown system, bad
     arguments, a directory that holds something else).
@@ -296,6 +303,10 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
     elif os.path.isdir(out) and os.listdir(out):
         raise DatasetError(f"{out!r} exists and is not a trajmoe dataset directory; "
                            f"choose an empty or new --out")
+    t_start = time.time()  # the compiler and the preflight count in the run's wall time
+    library = _compile(system, opts.jit, progress)
+    if preflight and not os.path.exists(run_path) and n >= PREFLIGHT_MIN_N:
+        _preflight(system, P, library, workers or 2, progress)
     try:
         os.makedirs(work, exist_ok=True)
     except OSError as exc:
@@ -310,17 +321,8 @@ def generate(spec: str, out: str, *, split: str = "train", n: int | None = None,
             if fname.startswith(TMP_PREFIX):
                 os.unlink(os.path.join(root, fname))
 
-    clock = _Clock(work)  # before the compiler: the wall time includes it
-    library = None
-    if opts.jit:
-        from optimal_control.ocp import compile_library
-
-        def announce():
-            if progress:
-                print(f"compiling the NLP of {system.name!r} with gcc (up to a few minutes, "
-                      "once per machine)…", file=sys.stderr, flush=True)
-
-        library = compile_library(system, on_compile=announce)
+    clock = _Clock(work)
+    clock.t0 = t_start
     shard_size = config["generator"]["shard_size"]  # perhaps the one the directory recorded
     shards = [np.arange(s, min(n, s + shard_size)) for s in range(0, n, shard_size)]
     subset = solve.cold_subset(n, opts.cold_fraction, seed)
@@ -514,6 +516,40 @@ def _differences(asked: dict, recorded: dict, auto_shards: bool) -> str:
         found = [f for f in found if f[0] != "shard_size"]
     return "; ".join(f"{k} is {show(x)} here, {show(y)} there" for k, x, y in found) or \
         "the generator's settings differ"
+
+
+def _compile(system, jit: bool, progress: bool) -> str | None:
+    """The system's NLP library (compiled once per machine), or None without ``jit``."""
+    if not jit:
+        return None
+    from optimal_control.ocp import compile_library
+
+    def announce():
+        if progress:
+            print(f"compiling the NLP of {system.name!r} with gcc (up to a few minutes, "
+                  "once per machine)…", file=sys.stderr, flush=True)
+
+    return compile_library(system, on_compile=announce)
+
+
+def _preflight(system, P, library, workers: int, progress: bool) -> None:
+    """Solve and track the first ``PREFLIGHT_STATES`` states before anything is written;
+    PreflightError with the diagnosis when even the oracle cannot be tracked."""
+    from optimal_control.ocp import Transcription
+    from tracking.physics_check import PREFLIGHT_STATES, preflight
+
+    if progress:
+        print(f"preflight: solving and tracking {PREFLIGHT_STATES} of the states "
+              "(--no-preflight skips it)…", file=sys.stderr, flush=True)
+    with solve.counted_eval_warnings():
+        check = preflight(system, P[:PREFLIGHT_STATES], workers=workers,
+                          transcription=Transcription(system, library=library))
+    if progress or not check["ok"]:
+        for line in [check["summary"], *check["lines"]]:
+            print(line, file=sys.stderr, flush=True)
+    if not check["ok"]:
+        raise PreflightError(f"{check['summary']}: the dataset would train models that cannot "
+                             "be tracked; nothing was written (--no-preflight goes on)")
 
 
 class _Clock:

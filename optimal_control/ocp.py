@@ -124,8 +124,9 @@ class Transcription:
         self.ng = g.shape[0]
         nlp = {"x": w, "p": p, "f": J, "g": g}
 
-        lbx = np.concatenate([np.tile(o.x_lower, N), np.tile(o.u_lower, N - 1), [o.tf_bounds[0]]])
-        ubx = np.concatenate([np.tile(o.x_upper, N), np.tile(o.u_upper, N - 1), [o.tf_bounds[1]]])
+        u_lo, u_hi = o.plan_bounds()  # the control margin is left to the feedback
+        lbx = np.concatenate([np.tile(o.x_lower, N), np.tile(u_lo, N - 1), [o.tf_bounds[0]]])
+        ubx = np.concatenate([np.tile(o.x_upper, N), np.tile(u_hi, N - 1), [o.tf_bounds[1]]])
         self.lbx, self.ubx = lbx.astype(float), ubx.astype(float)
         # per goal: parameter target (0 where free) and terminal constraint bounds
         self.goal_targets, self.goal_lbg, self.goal_ubg = [], [], []
@@ -147,6 +148,7 @@ class Transcription:
         self.nlp = nlp
         self._extra = extra
         self._polish = None
+        self._rollout = None
         if library is not None:
             try:
                 self._cold = ca.nlpsol("cold", "ipopt", library, {**COLD_OPTIONS, **extra})
@@ -171,7 +173,14 @@ class Transcription:
     def guess(self, x0, goal: int, guess: str) -> np.ndarray:
         """The system's cold initial guess as a trajectory vector."""
         s = self.system
-        X, U, tf = s.ocp.cold_start(np.asarray(x0, float), s.ocp.goals[goal], guess, self.N)
+        if s.ocp.initial_guess == "rollout":
+            if self._rollout is None:
+                from optimal_control.guesses import RolloutGuess
+
+                self._rollout = RolloutGuess(s)
+            X, U, tf = self._rollout(x0, goal, guess)
+        else:
+            X, U, tf = s.ocp.cold_start(np.asarray(x0, float), s.ocp.goals[goal], guess, self.N)
         w0 = s.pack(X, U, tf)
         return np.clip(w0, self.lbx, self.ubx)
 

@@ -6,6 +6,8 @@ NLP from each (``Transcription.polish``: IPOPT warm started, towards the goal th
 knot is nearest to) and returns the best converged solution. When none converges, the system's
 cold starts run (every goal, every guess), and the plan says so. The model is duck-typed
 (``predict``, optionally ``predict_top``), so this module imports no learning code.
+``Planner(system, None)`` has no model: it plans by cold starts alone, and as a tracker's
+replanner it re-solves from the rest of the plan alone (the oracle's replanning).
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ class Planner:
     Args:
         system: the System whose OCP is solved.
         model: a fitted estimator of that system (``predict(P) -> Z``; a MoE's
-            ``predict_top(P, k)`` gives its top-k experts' guesses).
+            ``predict_top(P, k)`` gives its top-k experts' guesses), or None: no guesses.
         candidates: how many of the gate's most probable experts warm start the solver,
             1 … the model's experts (an SNN: 1).
         min_probability: of those, the ones after the first whose gate probability is below
@@ -63,14 +65,8 @@ class Planner:
                  min_probability: float = 0.0, codegen: bool = True, cold_fallback: bool = True):
         from optimal_control.ocp import Transcription, compile_library
 
-        n_in, n_out = getattr(model, "n_features_in_", None), getattr(model, "n_outputs_", None)
-        if (n_in, n_out) != (system.nx, system.trajectory_dim):
-            raise TrajmoeError(f"the model maps {n_in} -> {n_out} values but {system.name} "
-                               f"needs {system.nx} -> {system.trajectory_dim}: a model of "
-                               "another system?")
-        trained_on = getattr(model, "metadata_", {}).get("system")
-        if trained_on is not None and trained_on != system.name:
-            raise TrajmoeError(f"the model was trained on {trained_on!r}, not {system.name!r}")
+        if model is not None:
+            self._check_model(system, model)
         most = getattr(model, "n_experts_", 1) if hasattr(model, "predict_top") else 1
         if not (isinstance(candidates, int | np.integer) and 1 <= candidates <= most):
             raise TrajmoeError(f"candidates must be a whole number in [1, {most}] (the model's "
@@ -83,10 +79,24 @@ class Planner:
         library = compile_library(system) if codegen else None
         self.transcription = Transcription(system, library=library)
 
+    @staticmethod
+    def _check_model(system: System, model) -> None:
+        n_in, n_out = getattr(model, "n_features_in_", None), getattr(model, "n_outputs_", None)
+        if (n_in, n_out) != (system.nx, system.trajectory_dim):
+            raise TrajmoeError(f"the model maps {n_in} -> {n_out} values but {system.name} "
+                               f"needs {system.nx} -> {system.trajectory_dim}: a model of "
+                               "another system?")
+        trained_on = getattr(model, "metadata_", {}).get("system")
+        if trained_on is not None and trained_on != system.name:
+            raise TrajmoeError(f"the model was trained on {trained_on!r}, not {system.name!r}")
+
     def guesses(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(experts (n, k), guesses (n, k, m))``: the model's candidates for each state, the
         ones below ``min_probability`` (after the first) as NaN."""
         states = self.check_states(states)
+        if self.model is None:
+            return (np.zeros((len(states), 0), dtype=np.int64),
+                    np.zeros((len(states), 0, self.system.trajectory_dim)))
         if not hasattr(self.model, "predict_top"):
             Z = np.asarray(self.model.predict(states), dtype=float)
             return np.full((len(states), 1), -1), Z[:, None, :]
@@ -137,7 +147,7 @@ class Planner:
         and the solver."""
         meta = getattr(self.model, "metadata_", {})
         drop = ("fit_seconds", "dataset_dir")  # neither changes the model
-        return {"model": type(self.model).__name__,
+        return {"model": "none" if self.model is None else type(self.model).__name__,
                 "model_metadata": {k: meta[k] for k in sorted(meta) if k not in drop},
                 "candidates": self.candidates, "min_probability": self.min_probability,
                 "cold_fallback": self.cold_fallback, "solver": "ipopt"}

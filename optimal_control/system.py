@@ -13,6 +13,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import numbers
 import os
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -58,6 +59,13 @@ class OCP:
     ``{"ipopt.max_iter": 3000}``.
     ``path_constraints(x) -> h`` (CasADi, x a state): ``h >= 0`` holds at every knot and every
     RK4 substep state, e.g. clearances from obstacles; None: no path constraints.
+    ``control_margin``: the share of each control's range that the plans leave to the feedback.
+    ``u_lower`` / ``u_upper`` are the actuators' limits (where the tracker clamps); the NLP
+    plans within ``plan_bounds()``, the range shrunk by the margin about its centre. 0: plans
+    may use the whole range (a bang-bang plan then leaves TVLQR no authority where it
+    saturates). ``initial_guess="rollout"``: ``optimal_control.guesses.rollout_guess``, a
+    seeded search over smooth control sequences through the planning model, one start per name
+    in ``guesses`` (for swing-ups and other tasks whose straight lines fail).
     """
 
     tf_bounds: tuple[float, float]
@@ -69,15 +77,26 @@ class OCP:
     substeps: int = 2
     x_lower: tuple[float, ...] | None = None
     x_upper: tuple[float, ...] | None = None
-    initial_guess: Callable[[Array, Goal, str, int], tuple[Array, Array, float]] | None = None
+    initial_guess: Callable[[Array, Goal, str, int], tuple[Array, Array, float]] | str | None = None
     guesses: tuple[str, ...] = ("default",)
     time_weight: float = 1.0
     ipopt_options: Mapping[str, Any] = field(default_factory=dict, hash=False)
     path_constraints: Callable[[Any], Any] | None = None
+    control_margin: float = 0.0
+
+    def plan_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The control bounds of the NLP: ``u_lower`` / ``u_upper`` shrunk by
+        ``control_margin`` of their width about the centre."""
+        lo, hi = np.asarray(self.u_lower, float), np.asarray(self.u_upper, float)
+        mid, half = (lo + hi) / 2, (hi - lo) / 2 * (1.0 - self.control_margin)
+        return mid - half, mid + half
 
     def cold_start(self, x0, goal: Goal, guess: str, n_knots: int):
         """The initial guess ``guess`` toward ``goal``: ``initial_guess``, or by default
         ``straight_line_guess`` with tf the geometric mean of the tf bounds."""
+        if isinstance(self.initial_guess, str):
+            raise TypeError(f"initial_guess={self.initial_guess!r} needs the planning model: "
+                            "Transcription.guess builds it")
         if self.initial_guess is not None:
             return self.initial_guess(x0, goal, guess, n_knots)
         return straight_line_guess(x0, goal, guess, n_knots, nu=len(self.u_lower),
@@ -105,6 +124,10 @@ class OCP:
         }
         if self.ipopt_options:  # absent when empty: hashes of older datasets stay valid
             out["ipopt_options"] = {k: self.ipopt_options[k] for k in sorted(self.ipopt_options)}
+        if self.control_margin:  # likewise
+            out["control_margin"] = self.control_margin
+        if isinstance(self.initial_guess, str):  # likewise; a callable is named by its guesses
+            out["initial_guess"] = self.initial_guess
         return out
 
 
@@ -118,6 +141,7 @@ def straight_line_guess(x0, goal: Goal, guess: str, n_knots: int, *, nu: int, tf
 
 
 FILL_MODES = ("nearest", "waves")
+INITIAL_GUESSES = ("rollout",)  # built-in cold-start strategies, by name
 
 
 @dataclass(frozen=True)
@@ -1108,13 +1132,19 @@ def _check_system(s: System) -> None:
             fail(f"ocp.{fname}", f"must have {n} entries (one per {what}), got {len(v)}")
     if any(a >= b for a, b in zip(o.u_lower, o.u_upper, strict=True)):
         fail("ocp.u_lower", f"must be below ocp.u_upper, got {o.u_lower!r} / {o.u_upper!r}")
+    m = o.control_margin
+    if not isinstance(m, numbers.Real) or isinstance(m, bool) or not 0.0 <= m < 1.0:
+        fail("ocp.control_margin", f"must be a number in [0, 1), got {m!r}")
     if not o.goals:
         fail("ocp.goals", "must list at least one terminal goal")
     for g in o.goals:
         if not isinstance(g, Goal) or len(g.target) != nx:
             fail("ocp.goals", f"entries must be Goal with {nx} targets, got {g!r}")
-    if o.initial_guess is not None and not callable(o.initial_guess):
-        fail("ocp.initial_guess", "must be callable or None")
+    if not (o.initial_guess is None or callable(o.initial_guess)
+            or o.initial_guess in INITIAL_GUESSES):
+        fail("ocp.initial_guess", f"must be a callable, None or one of "
+                                  f"{', '.join(map(repr, INITIAL_GUESSES))}, got "
+                                  f"{o.initial_guess!r}")
     if not o.guesses:
         fail("ocp.guesses", "must name at least one initial guess")
 

@@ -15,6 +15,7 @@ Four checks (``trajmoe validate-system``):
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import mujoco
@@ -236,8 +237,13 @@ def oracle_check(system: System, n: int = 20, seed: int = 0, workers: int = 2,
     t_solve = time.perf_counter() - t0
     tracker = Tracker(system) if tracker is None else tracker
     idx = np.flatnonzero(conv)
-    res = tracker.rollout_batch(P[idx], Z[idx], workers=workers) if len(idx) else None
+    res = (tracker.rollout_batch(P[idx], Z[idx], workers=workers, record=True)
+           if len(idx) else None)
     m = int(len(idx))
+    diagnosis = []  # why the oracle missed, when it did
+    if (res is not None and res.n_success < m) or m < n:
+        diagnosis = diagnosis_lines(system, diagnose(system, P[idx], Z[idx], res)
+                                    if res is not None else [], statuses[~conv])
     k = res.n_success if res is not None else 0
     ok = m > 0 and k >= ORACLE_MIN_RATE * m - 1e-9
     failures = []
@@ -267,7 +273,7 @@ def oracle_check(system: System, n: int = 20, seed: int = 0, workers: int = 2,
         "reasons": res.counts() if res is not None else {},
         "max_error": _json_num(float(np.max(res.error))) if m else None,
         "success_tolerance": float(system.success_tolerance),
-        "failures": failures, "not_converged_samples": not_conv,
+        "failures": failures, "not_converged_samples": not_conv, "diagnosis": diagnosis,
         "solve_seconds": round(t_solve, 3),
         "seconds": round(time.perf_counter() - t0, 3),
     }
@@ -309,3 +315,155 @@ def validate_system(system: System, *, n: int = 1000, n_sequences: int = 5,
                          "(compared there)" for i, r in enumerate(runs) if r.limit is not None],
         extra=extra,
     )
+
+
+# -- why a plan cannot be tracked ------------------------------------------------------------
+#: a control knot this close to a bound (share of the range) counts as riding it
+AT_BOUND = 0.01
+#: share of the plan's control knots at the bounds above which TVLQR has little authority left
+SATURATED = 0.3
+
+
+def openloop_departure(system: System, x0, z) -> float | None:
+    """The plan ``z``'s controls replayed open loop in MuJoCo from ``x0``, each interval's
+    control held for a whole number of physics steps (the step shortened to divide the
+    interval, so that MuJoCo reaches each knot's time): the first knot time at which the state
+    is more than the success tolerance from the plan's knot (angles wrapped), or None when it
+    stays within it to tf."""
+    X, U, tf = system.unpack(np.asarray(z, float))
+    model = system.model()
+    N = len(X)
+    dt = tf / (N - 1)
+    steps = max(1, math.ceil(dt / float(model.opt.timestep) - 1e-9))
+    model.opt.timestep = dt / steps
+    data = mujoco.MjData(model)
+    qpos, qvel = system.mujoco.to_mujoco(np.asarray(x0, float), U[0])
+    data.qpos[:], data.qvel[:] = qpos, qvel
+    mujoco.mj_forward(model, data)
+    for k in range(1, N):
+        for _ in range(steps):
+            x = system.mujoco.from_mujoco(data.qpos, data.qvel)
+            data.ctrl[:] = system.mujoco.ctrl(x, U[k - 1])
+            mujoco.mj_step(model, data)
+        x = np.asarray(system.mujoco.from_mujoco(data.qpos, data.qvel), float)
+        gap = np.linalg.norm(state_difference(system, x, X[k]))
+        if not np.isfinite(gap) or gap > system.success_tolerance:
+            return float(k * dt)
+    return None
+
+
+def diagnose(system: System, X0, Z, res=None) -> list[dict]:
+    """Why each plan ``Z[i]`` from ``X0[i]`` may not be tracked: the share of its control knots
+    at the plan's bounds and at the actuators' range, when its open-loop replay in MuJoCo leaves
+    the tolerance (``openloop_departure``), and, from ``res`` (RolloutResults recorded with
+    ``record=True``), when the tracking error first exceeded the tolerance. One dict each."""
+    lo, hi = system.ocp.plan_bounds()
+    a_lo, a_hi = np.asarray(system.ocp.u_lower, float), np.asarray(system.ocp.u_upper, float)
+    tol = AT_BOUND * (a_hi - a_lo)
+    out = []
+    for i, (x0, z) in enumerate(zip(np.asarray(X0, float), np.asarray(Z, float), strict=True)):
+        X, U, tf = system.unpack(z)
+        d = {"tf": float(tf),
+             "at_plan_bounds": float(np.mean((U <= lo + tol) | (U >= hi - tol))),
+             "at_actuator_limits": float(np.mean((U <= a_lo + tol) | (U >= a_hi - tol))),
+             "openloop_leaves_at": openloop_departure(system, x0, z)}
+        if res is not None and res.tracking_error is not None:
+            over = np.flatnonzero(res.tracking_error[i] > system.success_tolerance)
+            d["tracking_leaves_at"] = float(res.time[over[0]]) if len(over) else None
+            d["reason"] = str(res.reason[i])
+        out.append(d)
+    return out
+
+
+def diagnosis_lines(system: System, diags: list[dict], statuses=None) -> list[str]:
+    """What ``diagnose``'s dicts say, and what to try, in a few lines (``statuses``: the cold
+    starts' IPOPT statuses per state, for the states that converged from none)."""
+    lines = []
+    if diags:
+        sat = np.array([d["at_plan_bounds"] for d in diags])
+        lines.append(f"plans at the control bounds: median {np.median(sat):.0%} of the knots "
+                     f"(max {sat.max():.0%}); at the actuators' range "
+                     f"{np.median([d['at_actuator_limits'] for d in diags]):.0%}")
+        if np.median(sat) >= SATURATED and system.ocp.control_margin == 0:
+            lines.append("  -> the feedback has no authority where a plan saturates: set "
+                         "OCP.control_margin (e.g. 0.2) so that plans leave it some")
+        tf = np.array([d["tf"] for d in diags])
+        leave = np.array([np.inf if d["openloop_leaves_at"] is None else d["openloop_leaves_at"]
+                          for d in diags])
+        left = np.isfinite(leave)
+        lines.append(f"open loop in MuJoCo: {int(left.sum())} of {len(diags)} plans leave the "
+                     f"tolerance {system.success_tolerance:g} before tf" + (
+                         f", after a median {np.median(leave[left]):.2f} s of "
+                         f"{np.median(tf[left]):.2f} s" if left.any() else ""))
+        if left.any() and np.median(leave[left] / tf[left]) < 0.5:
+            lines.append("  -> the motion is sensitive to small errors: re-solve from the "
+                         "MuJoCo state as it goes (a [[planners]] row with replan_every)")
+        grew = [d.get("tracking_leaves_at") for d in diags if "tracking_leaves_at" in d]
+        missed = [d for d in diags if d.get("reason") not in (None, "ok")]
+        if grew:
+            times = [t for t, d in zip(grew, diags, strict=False) if t is not None
+                     and d.get("reason") != "ok"]
+            lines.append(f"TVLQR tracking: {len(missed)} of {len(grew)} missed" + (
+                f"; their error first exceeded the tolerance at a median {np.median(times):.2f} s"
+                if times else ""))
+    if statuses is not None and len(statuses):
+        flat = sorted({str(s) for row in statuses for s in row})
+        lines.append(f"{len(statuses)} states converged from no cold start (IPOPT: "
+                     f"{', '.join(flat[:3])})")
+        if system.ocp.initial_guess is None:
+            lines.append("  -> straight lines to the goal are no start for this task: try "
+                         "OCP(initial_guess=\"rollout\") (guesses rolled out through the model)")
+    return lines
+
+
+#: states the preflight solves and tracks before a long ``generate``
+PREFLIGHT_STATES = 5
+
+
+def preflight(system: System, P, *, workers: int = 2, transcription=None) -> dict:
+    """Before a long run: the exact solutions at the states ``P`` (every cold start), tracked
+    by TVLQR and, when that misses, by a tracker re-solving every quarter of the median tf
+    from the MuJoCo state (``Planner(system, None)``). ``ok`` when either tracks at least
+    ``ORACLE_MIN_RATE`` of the converged ones. Returns ok, summary, lines (the diagnosis),
+    the counts and ``replan_every`` (None when TVLQR alone does)."""
+    import time
+
+    from optimal_control.planner import Planner
+    from tracking.rollout import Tracker
+
+    t0 = time.perf_counter()
+    P = np.atleast_2d(np.asarray(P, float))
+    Z, conv, statuses, _, _ = exact_solutions(system, P, transcription)
+    idx = np.flatnonzero(conv)
+    out = {"n": len(P), "converged": int(len(idx)), "tvlqr": 0, "replanning": None,
+           "replan_every": None}
+    lines = []
+    if len(idx):
+        tracker = Tracker(system)
+        res = tracker.rollout_batch(P[idx], Z[idx], workers=workers, record=True)
+        out["tvlqr"] = res.n_success
+        diags = diagnose(system, P[idx], Z[idx], res)
+        if res.n_success < ORACLE_MIN_RATE * len(idx):
+            every = max(float(np.median(Z[idx, -1])) / 4, tracker.control_period)
+            replanned = tracker.replace(replanner=Planner(system, None), replan_every=every)
+            out["replanning"] = replanned.rollout_batch(P[idx], Z[idx], workers=1).n_success
+            out["replan_every"] = round(every, 3)
+        lines = diagnosis_lines(system, diags, statuses[~conv])
+        if out["replanning"] is not None and out["replanning"] < ORACLE_MIN_RATE * len(idx):
+            lines.append("  -> re-solving from the MuJoCo state did not track them either: does "
+                         "MuJoCo move as the planning model says? (trajmoe validate-system)")
+    else:
+        lines = diagnosis_lines(system, [], statuses)
+    m = len(idx)
+    tvlqr_ok = m > 0 and out["tvlqr"] >= ORACLE_MIN_RATE * m - 1e-9
+    replan_ok = m > 0 and (out["replanning"] or 0) >= ORACLE_MIN_RATE * m - 1e-9
+    out["ok"] = bool(tvlqr_ok or replan_ok)
+    summary = f"preflight: {m} of {len(P)} seeded states solved; the oracle tracks {out['tvlqr']}"
+    summary += f"/{m} with TVLQR"
+    if out["replanning"] is not None:
+        summary += (f", {out['replanning']}/{m} re-solving every {out['replan_every']:g} s"
+                    + (" (track this system with a replanning row)" if replan_ok else ""))
+    out["summary"] = summary
+    out["lines"] = lines
+    out["seconds"] = round(time.perf_counter() - t0, 3)
+    return out
