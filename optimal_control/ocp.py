@@ -53,7 +53,9 @@ WARM_OPTIONS = {
 #: A polish from a guess near the optimum (a learned prediction, no multipliers): the warm start
 #: with zero multipliers, the barrier parameter and the pushes off the bounds small enough that
 #: an exact solution comes back in 1-3 iterations (2 typically).
-POLISH_OPTIONS = {**WARM_OPTIONS, "ipopt.mu_init": 1e-9,
+# the planner's solves run inside rollouts, thousands of them: a guess that meets a NaN or an
+# inf fails and its status says so, instead of one stderr line per failed evaluation
+POLISH_OPTIONS = {**WARM_OPTIONS, "ipopt.mu_init": 1e-9, "show_eval_warnings": False,
                   **{f"ipopt.warm_start_{k}": 1e-9 for k in (
                       "bound_push", "bound_frac", "slack_bound_push", "slack_bound_frac",
                       "mult_bound_push")}}

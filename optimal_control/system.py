@@ -88,6 +88,8 @@ class OCP:
         """The control bounds of the NLP: ``u_lower`` / ``u_upper`` shrunk by
         ``control_margin`` of their width about the centre."""
         lo, hi = np.asarray(self.u_lower, float), np.asarray(self.u_upper, float)
+        if not self.control_margin:  # the bounds as written, to the last bit
+            return lo, hi
         mid, half = (lo + hi) / 2, (hi - lo) / 2 * (1.0 - self.control_margin)
         return mid - half, mid + half
 

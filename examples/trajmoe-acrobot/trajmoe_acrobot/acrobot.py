@@ -14,6 +14,15 @@ The optima pump: the elbow swings the arm back and forth before it rises, so a s
 from x0 to the goal is no start (IPOPT reports it infeasible); the cold starts are the
 framework's rollout guesses (``initial_guess="rollout"``: a seeded search over smooth control
 sequences through the planning model), ``ROLLOUT_GUESSES`` of them per goal.
+
+Measured (2-core AMD EPYC): at 12 seeded validation states straight-line guesses converged at
+4 (17 % of the starts), the rollout guesses at all 12 (64 %), and cheaper where both did. On
+200 validation states the exact plans tracked by TVLQR succeeded 126 times with no margin and
+185 with the margin of 0.2; re-solving every 0.5 s from the MuJoCo state (the oracle's
+replanning row) 199 and 200. The margin alone does not make the swing-up trackable; re-solving
+does, and the margin helps both. The motor is 6 N m rather than dm_control's 2 N m
+(``suite/acrobot.xml``, gear 2): there the best rollouts ended 2.4 or more (the norm of the
+state's gap) from upright and no start converged within tf <= 15 s at |u| <= 0.8 (6 states).
 """
 
 from __future__ import annotations
@@ -63,12 +72,12 @@ def make_system() -> System:
             upper=(0.5, 0.5, 0.5, 0.5),
             train_n=600,
             validation_n=200,
-            # every cold start on 200 states of a set: the optima are rugged (how and when
+            # every cold start on 150 states of a set: the optima are rugged (how and when
             # to pump), and of 200 validation states solved from a cold subset of 40 or 60
             # (the rest warm from them, swept from every neighbour), 63 ended >= 0.1 %
             # costlier (up to 17 %) than from a subset of 150; sweeps did not find the better
             # minima
-            cold_samples=200,
+            cold_samples=150,
         ),
         success_tolerance=SUCCESS_TOLERANCE,
         description="acrobot swing-up, elbow actuated (underactuated example plugin); 2 goals",
