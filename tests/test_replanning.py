@@ -107,8 +107,12 @@ model = "snn"
 id = "snn-replan"
 model = "snn"
 replan_every = 0.5
+[[planners]]
+id = "oracle-replan"
+model = "oracle"
+replan_every = 0.5
 [robustness]
-models = ["snn-replan"]
+models = ["snn-replan", "oracle-replan"]
 families = ["force_range"]
 grid = 1
 draws = 1
@@ -152,8 +156,13 @@ def test_planner_rows_in_an_experiment_and_a_study(tmp_path):
     cfg = ExperimentConfig.load(_config(tmp_path))
     out = tmp_path / "run"
     rows = {r["id"]: r for r in run_experiment(cfg, out, quiet=True).rows}
-    assert list(rows) == ["snn", "snn-polished", "snn-replan"]
+    assert list(rows) == ["snn", "snn-polished", "snn-replan", "oracle-replan"]
     snn, polished, replan = rows["snn"], rows["snn-polished"], rows["snn-replan"]
+    # the oracle's row re-solves the exact solutions from the rest of each plan alone
+    oracle = rows["oracle-replan"]
+    assert oracle["validation_error"] == 0.0 and oracle["planner"]["model"] == "oracle"
+    assert oracle["success"] == oracle["oracle_success"] == 12
+    assert oracle["planner"]["re_solves_per_rollout"] > 1
     # the polish lands on optima (some of another class than the exact one): nearer the
     # exact solutions than a 20-epoch network's guesses
     assert polished["validation_error"] < 0.5 * snn["validation_error"]
@@ -172,7 +181,8 @@ def test_planner_rows_in_an_experiment_and_a_study(tmp_path):
     assert texts and all("re-solved" in t for t in texts)  # the replays replanned too
 
     report = run_robustness(cfg, out, quiet=True)
-    assert report["sources"] == ["oracle", "snn-replan"]
+    assert report["sources"] == ["oracle", "snn-replan", "oracle-replan"]
+    assert report["splits"]["oracle-replan"]["nominal"]["success"] == 12
     nominal = report["splits"]["snn-replan"]["nominal"]
     assert (nominal["success"], nominal["n"]) == (replan["success"], 12)
     assert report["splits"]["snn-replan"]["extreme"]["n"] == 12

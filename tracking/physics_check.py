@@ -229,11 +229,13 @@ def oracle_check(system: System, n: int = 20, seed: int = 0, workers: int = 2,
     min_rate, reasons, failures, not_converged_samples, seconds)."""
     import time
 
+    from optimal_control.solve import counted_eval_warnings
     from tracking.rollout import Tracker
 
     t0 = time.perf_counter()
     P = system.parameters("validation", n=n, seed=seed)
-    Z, conv, statuses, cost, goal = exact_solutions(system, P)
+    with counted_eval_warnings():  # a failing cold start's NaN lines, not printed
+        Z, conv, statuses, cost, goal = exact_solutions(system, P)
     t_solve = time.perf_counter() - t0
     tracker = Tracker(system) if tracker is None else tracker
     idx = np.flatnonzero(conv)
