@@ -464,11 +464,10 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
     notes = experiment_notes(cfg, system, train, models, result)
     if cfg.planners:
         notes += ["", *planner_lines(rows)]
-    with clock("diagnosis of the oracle's misses"):
-        why = oracle_misses(system, tracker, val.P[conv], val.Z[conv], oracle.rollouts,
-                            cfg.workers)
-    if why:
-        notes += ["", *why]
+    if not oracle.rollouts.success.all():
+        with clock("diagnosis of the oracle's misses"):
+            notes += ["", *oracle_misses(system, tracker, val.P[conv], val.Z[conv],
+                                         oracle.rollouts, cfg.workers)]
     notes += ["", *figure_lines(files, out)]
     result.seconds = time.perf_counter() - t_start
     notes += ["", *stage_table(clock.rows, result.seconds, fits=rows)]

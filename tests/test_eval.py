@@ -386,7 +386,7 @@ def test_run_refuses_bad_configs_in_one_line_and_writes_nothing(cli, tmp_path):
     for old, new, needle in [
         ("[tracking]", "[trackng]", "unknown key 'trackng' in the top level"),
         ("hidden = [10]", "hiden = [10]", "unknown key 'hiden'"),
-        ('system = "pendulum"', 'system = "acrobot"', "unknown system 'acrobot'"),
+        ('system = "pendulum"', 'system = "unicycle"', "unknown system 'unicycle'"),
         ('labels = "expert"', 'labels = "nope"', "has no labeling 'nope' (known: expert"),
         ("validation_n = 10", "validation_n = 10\nvalidation_cold_fraction = 2",
          "[data] validation_cold_fraction: cold_fraction (--cold-fraction) must be in (0, 1]"),
