@@ -130,7 +130,7 @@ def _config(tmp_path, text=TINY):
     ('replan_every = 0.5', 'replan_every = inf', "replan_every must be a positive"),
     ('replan_every = 0.5', 'candidates = 0', "candidates must be an integer >= 1"),
     ('replan_every = 0.5', 'replan_evry = 0.5', "did you mean 'replan_every'"),
-    ('models = ["snn-replan"]', 'models = ["snn-other"]', "no [[models]] row 'snn-other'"),
+    ('models = ["snn-replan",', 'models = ["snn-other",', "no [[models]] row 'snn-other'"),
 ])
 def test_planner_rows_are_checked_when_loaded(tmp_path, old, new, message):
     from eval.config import ExperimentConfig

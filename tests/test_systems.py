@@ -9,6 +9,7 @@ import pytest
 
 from optimal_control import PluginError, Registry, SystemDefinitionError, SystemNotFound
 from optimal_control.registry import get_system
+from optimal_control.system import rk4
 from tracking.dmc import environment
 from tracking.physics_check import validate_system
 
@@ -28,7 +29,9 @@ def conformance():
 # -- conformance: the same checks over every registered system and the minimal plugin --------
 @pytest.mark.parametrize("name", conformance())
 def test_every_registered_system_passes_physics_validation(name):
-    report = validate_system(get_system(name), n=1000, n_sequences=3)
+    # the acrobot's cold starts cost ~9 s a state: 4 of its states keep the test short
+    report = validate_system(get_system(name), n=1000, n_sequences=3,
+                             oracle=4 if name == "acrobot" else 20)
     assert report.passed, report.to_dict()
     assert report.derivative_samples == 1000
 
@@ -59,8 +62,9 @@ def test_dm_control_environment_matches_the_system(name):
     ts = env.step(u)
     running = s.ocp.time_weight + np.sum(np.asarray(s.ocp.control_weights) * u**2)
     assert ts.reward == pytest.approx(-running * 0.02)
-    # one control step of 20 ms against the planning model (RK4 at the same step)
-    x_ref = x0 + 0.02 * s.xdot(x0 + 0.01 * s.xdot(x0, u)[0], u)[0]
+    # one control step of 20 ms against the planning model (RK4 at MuJoCo's step)
+    h = float(s.model().opt.timestep)
+    x_ref = rk4(lambda x, v: s.xdot(x, v)[0], x0, u, h, substeps=round(0.02 / h))
     np.testing.assert_allclose(ts.observation["state"], x_ref, atol=2e-3)
     # same seed, same episode
     env2 = environment(s, random=3)

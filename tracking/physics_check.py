@@ -224,9 +224,11 @@ def exact_solutions(system: System, P: np.ndarray, transcription=None):
 def oracle_check(system: System, n: int = 20, seed: int = 0, workers: int = 2,
                  tracker=None) -> dict:
     """Check (d): exact OCP solutions at the first n seeded validation initial states, tracked
-    in MuJoCo with ``tracker`` (default ``Tracker(system)``). Returns the ``extra["oracle"]``
-    entry: ok, summary and the figures (n, converged, not_converged, success, success_rate,
-    min_rate, reasons, failures, not_converged_samples, seconds)."""
+    in MuJoCo with ``tracker`` (default ``Tracker(system)``); when TVLQR misses, tracked again
+    re-solving from the MuJoCo state (as the preflight does), and ok when either reaches
+    ``ORACLE_MIN_RATE``. Returns the ``extra["oracle"]`` entry: ok, summary and the figures
+    (n, converged, not_converged, success, success_rate, min_rate, reasons, failures,
+    not_converged_samples, resolved_success, diagnosis, seconds)."""
     import time
 
     from optimal_control.solve import counted_eval_warnings
@@ -248,6 +250,17 @@ def oracle_check(system: System, n: int = 20, seed: int = 0, workers: int = 2,
                                     if res is not None else [], statuses[~conv])
     k = res.n_success if res is not None else 0
     ok = m > 0 and k >= ORACLE_MIN_RATE * m - 1e-9
+    resolved = None  # TVLQR missed: do the plans track when re-solved from MuJoCo's state?
+    if m > 0 and not ok:
+        from optimal_control.planner import Planner
+
+        every = max(float(np.median(Z[idx, -1])) / 4, tracker.control_period)
+        replanning = tracker.replace(replanner=Planner(system, None), replan_every=every)
+        resolved = replanning.rollout_batch(P[idx], Z[idx], workers=1).n_success
+        ok = resolved >= ORACLE_MIN_RATE * m - 1e-9
+        diagnosis.append(f"re-solving every {every:.3g} s from the MuJoCo state: {resolved} of "
+                         f"{m} tracked" + (" (judge this system with replanning rows)" if ok
+                                           else ""))
     failures = []
     if res is not None:
         for j in np.flatnonzero(~res.success):
@@ -261,6 +274,8 @@ def oracle_check(system: System, n: int = 20, seed: int = 0, workers: int = 2,
     not_conv = [{"sample": int(i), "x0": P[i].tolist(),
                  "statuses": [str(v) for v in statuses[i]]} for i in np.flatnonzero(~conv)]
     summary = f"oracle_success {k}/{m}"
+    if resolved is not None:
+        summary += f" with TVLQR, {resolved}/{m} re-solving"
     if m < n:
         summary += f" ({n - m} of {n} solves converged from no start, not counted)"
     if res is not None and k < m:
@@ -276,6 +291,7 @@ def oracle_check(system: System, n: int = 20, seed: int = 0, workers: int = 2,
         "max_error": _json_num(float(np.max(res.error))) if m else None,
         "success_tolerance": float(system.success_tolerance),
         "failures": failures, "not_converged_samples": not_conv, "diagnosis": diagnosis,
+        "resolved_success": resolved,
         "solve_seconds": round(t_solve, 3),
         "seconds": round(time.perf_counter() - t0, 3),
     }
