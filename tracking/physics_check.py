@@ -252,11 +252,7 @@ def oracle_check(system: System, n: int = 20, seed: int = 0, workers: int = 2,
     ok = m > 0 and k >= ORACLE_MIN_RATE * m - 1e-9
     resolved = None  # TVLQR missed: do the plans track when re-solved from MuJoCo's state?
     if m > 0 and not ok:
-        from optimal_control.planner import Planner
-
-        every = max(float(np.median(Z[idx, -1])) / 4, tracker.control_period)
-        replanning = tracker.replace(replanner=Planner(system, None), replan_every=every)
-        resolved = replanning.rollout_batch(P[idx], Z[idx], workers=1).n_success
+        resolved, every = resolved_success(system, tracker, P[idx], Z[idx])
         ok = resolved >= ORACLE_MIN_RATE * m - 1e-9
         diagnosis.append(f"re-solving every {every:.3g} s from the MuJoCo state: {resolved} of "
                          f"{m} tracked" + (" (judge this system with replanning rows)" if ok
@@ -295,6 +291,17 @@ def oracle_check(system: System, n: int = 20, seed: int = 0, workers: int = 2,
         "solve_seconds": round(t_solve, 3),
         "seconds": round(time.perf_counter() - t0, 3),
     }
+
+
+def resolved_success(system: System, tracker, P, Z) -> tuple[int, float]:
+    """How many of the plans ``Z`` from ``P`` ``tracker`` follows when it re-solves them every
+    quarter of their median tf from the MuJoCo state (``Planner(system, None)``: from the rest
+    of the plan alone), and that period."""
+    from optimal_control.planner import Planner
+
+    every = max(float(np.median(Z[:, -1])) / 4, tracker.control_period)
+    replanning = tracker.replace(replanner=Planner(system, None), replan_every=every)
+    return replanning.rollout_batch(P, Z, workers=1).n_success, every
 
 
 def _json_num(v) -> float | None:
@@ -446,7 +453,6 @@ def preflight(system: System, P, *, workers: int = 2, transcription=None) -> dic
     the counts and ``replan_every`` (None when TVLQR alone does)."""
     import time
 
-    from optimal_control.planner import Planner
     from tracking.rollout import Tracker
 
     t0 = time.perf_counter()
@@ -462,9 +468,7 @@ def preflight(system: System, P, *, workers: int = 2, transcription=None) -> dic
         out["tvlqr"] = res.n_success
         diags = diagnose(system, P[idx], Z[idx], res)
         if res.n_success < ORACLE_MIN_RATE * len(idx):
-            every = max(float(np.median(Z[idx, -1])) / 4, tracker.control_period)
-            replanned = tracker.replace(replanner=Planner(system, None), replan_every=every)
-            out["replanning"] = replanned.rollout_batch(P[idx], Z[idx], workers=1).n_success
+            out["replanning"], every = resolved_success(system, tracker, P[idx], Z[idx])
             out["replan_every"] = round(every, 3)
         lines = diagnosis_lines(system, diags, statuses[~conv])
         if out["replanning"] is not None and out["replanning"] < ORACLE_MIN_RATE * len(idx):
