@@ -2,7 +2,9 @@
 
 A synthetic smooth map with three sign jumps (two planes and a cylinder, so 8 true groups) stands
 in for the vehicle's data (generating that is a cluster-sized job). Prints the wall time, the
-groups found and their agreement with the true ones:
+groups found and their agreement with the true ones, and the time against the paper's
+clustering of the same data told its number of groups (pca-kmeans with k = 8), timed in the same
+run:
 
     python bench/auto_clustering_speed.py
 """
@@ -14,7 +16,7 @@ import time
 
 import numpy as np
 
-from moe.clustering import find_continuous_groups
+from moe.clustering import cluster_trajectories, find_continuous_groups
 
 
 def synthetic_vehicle(n: int = 120_009, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -37,8 +39,12 @@ def main() -> None:
     t0 = time.perf_counter()
     labels, report = find_continuous_groups(P, Z)
     seconds = time.perf_counter() - t0
-    print(f"{len(P)} samples, P {P.shape[1]}-D, Z {Z.shape[1]}-D: {seconds:.1f} s wall on "
-          f"{os.cpu_count()} cores (load average {os.getloadavg()[0]:.1f})")
+    t0 = time.perf_counter()
+    cluster_trajectories(Z, "pca-kmeans", int(true.max()) + 1, seed=0)
+    baseline = time.perf_counter() - t0
+    print(f"{len(P)} samples, P {P.shape[1]}-D, Z {Z.shape[1]}-D: auto {seconds:.1f} s wall on "
+          f"{os.cpu_count()} cores (load average {os.getloadavg()[0]:.1f}); pca-kmeans with "
+          f"k = {int(true.max()) + 1}: {baseline:.1f} s, ratio {seconds / baseline:.1f}x")
     print(report.summary(labels, true, reference_name="true"))
 
 

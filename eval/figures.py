@@ -94,10 +94,14 @@ def success_bars(rows: list[dict], path: Path, *, title: str) -> Path:
 
 def found_groups(P: np.ndarray, groups: np.ndarray, path: Path, *, xlabel: str, ylabel: str,
                  axes: tuple[int, int] = (0, 1), reference: np.ndarray | None = None,
-                 reference_title: str = "system labels") -> Path:
+                 reference_title: str = "system labels",
+                 regions: np.ndarray | None = None) -> Path:
     """The groups ``clustering="auto"`` found, on the plane of two parameter axes (pendulum:
-    (θ0, ω0)); with ``reference`` labels of the same samples, a panel of those beside it."""
+    (θ0, ω0)); with ``reference`` labels of the same samples, a panel of those beside it, and
+    with ``regions`` (:func:`moe.clustering.over_split`), a panel of the regions it merged."""
     panels = {} if reference is None else {reference_title: reference}
+    if regions is not None:
+        panels["regions before merging"] = regions
     panels["auto"] = groups
     fig, axs = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 4), squeeze=False)
     i, j = axes
@@ -227,10 +231,13 @@ def system_figures(cfg, system, train, models: dict, out: Path, val=None) -> dic
         files.update(_path_figures(cfg, system, train, val, models, out, xlabel, ylabel))
     auto = next((m.id for m in cfg.models if m.clustering == "auto" and m.id in models), None)
     if auto is not None:
+        from moe.clustering import over_split
+
+        P, Z = train.P[train.converged], train.Z[train.converged]
         files["auto_groups"] = str(found_groups(
-            train.P[train.converged], models[auto].labels_, out / "fig1c_auto_groups.png",
-            xlabel=xlabel, ylabel=ylabel, axes=(i, j), reference=train.labels[train.converged],
-            reference_title="expert labels"))
+            P, models[auto].labels_, out / "fig1c_auto_groups.png", xlabel=xlabel,
+            ylabel=ylabel, axes=(i, j), reference=train.labels[train.converged],
+            reference_title="expert labels", regions=over_split(P, Z)))
     return files
 
 

@@ -142,7 +142,8 @@ FIGURE_CAPTIONS = {
     "final_errors": "Final-state error of every tracked rollout against the tolerance",
     "theta_f": "The final state predicted over the parameter plane (paper Fig. 1b/d)",
     "clusters": "The training states coloured by each labeling (paper Fig. 1c)",
-    "auto_groups": "The groups `clustering = \"auto\"` found, beside the expert labels",
+    "auto_groups": "The groups `clustering = \"auto\"` found, beside the expert labels and the "
+                   "regions it merged",
     "paths": "Predicted paths seen from above, with the obstacles",
     "predicted_class": "The validation states by their class and by the gate's pick",
 }

@@ -457,7 +457,7 @@ class MoE(RegressorMixin, NetworkEstimator):
         self.regressors_ = [networks[f"regressor_{e}"] for e in range(n_regressors)]
         self.n_experts_ = n_regressors
         if isinstance(self.clustering_report_, dict):
-            self.clustering_report_ = GroupReport(**self.clustering_report_)
+            self.clustering_report_ = GroupReport.from_dict(self.clustering_report_)
         self.labels_ = arrays["labels"]
         self._freeze()
         self._build_fast()

@@ -76,12 +76,39 @@ def test_small_jump_on_a_steep_slope():
     check_recovered(P, true, trajectories(P, 1.0 * true + steep(P, 2.0, 4.0)))
 
 
+def six_dimensional(n: int = 4000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Uniform samples of [-1, 1]^6 and a smooth map of all six to 30-point curves: the
+    quadrotor's sparsity (the 10 nearest neighbours of a sample lie ~0.8 standard deviations
+    apart, wider than the narrow band below)."""
+    P = np.random.default_rng(seed).uniform(-1, 1, size=(n, 6))
+    smooth = (np.sin(2 * np.outer(P[:, 0], T)) + np.cos(3 * np.outer(P[:, 1], T))
+              + np.outer(P[:, 2] * P[:, 3], T) + np.sin(np.outer(P[:, 4] + P[:, 5], T)))
+    return P, smooth
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_narrow_band_in_six_dimensions(seed):
+    """Three classes along p0, the middle one a band 15 % of the box wide (like the
+    quadrotor's narrow classes), each offset by a jump of 3 t."""
+    P, smooth = six_dimensional(seed=seed)
+    true = (P[:, 0] > -0.15).astype(int) + (P[:, 0] > 0.15)
+    labels, report = find_continuous_groups(P, smooth + 3.0 * true[:, None] * T)
+    assert report.n_groups == 3, report.summary(labels, true)
+    assert adjusted_rand_score(true, labels) >= 0.9, report.summary(labels, true)
+
+
+def test_continuous_map_in_six_dimensions_gives_one_group():
+    P, smooth = six_dimensional()
+    labels, report = find_continuous_groups(P, smooth + 3.0 * np.tanh(2 * P[:, :1]) * T)
+    assert report.n_groups == 1, report.summary()
+
+
 def check_recovered(P, true, Z):
     labels, report = find_continuous_groups(P, Z)
     assert report.n_groups == true.max() + 1, report.summary(labels, true)
     assert adjusted_rand_score(true, labels) >= 0.95, report.summary(labels, true)
     assert report.sizes == np.bincount(labels).tolist()
-    assert report.n_jump_edges > 0
+    assert report.kept_apart and min(k["statistic"] for k in report.kept_apart) >= report.threshold
 
 
 @pytest.mark.parametrize("steepness", [2.0, 4.0])
@@ -120,6 +147,7 @@ def test_duplicated_parameters_and_constant_solutions():
         (np.zeros(5), np.zeros((5, 3)), {}, "P must be a 2-D array"),
         (np.zeros((5, 2)), np.zeros((5, 3)), {"n_neighbors": 0}, "n_neighbors must be an int"),
         (np.zeros((5, 2)), np.zeros((5, 3)), {"min_group_fraction": 1.5}, "min_group_fraction"),
+        (np.zeros((5, 2)), np.zeros((5, 3)), {"threshold": 0}, "threshold must be a number > 0"),
     ],
 )
 def test_bad_input_is_refused_clearly(P, Z, kwargs, message):
@@ -192,6 +220,21 @@ def test_model_saved_without_a_clustering_report_still_loads(tmp_path):
     doc_path.write_text(json.dumps(doc))
     loaded = MoE.load(tmp_path / "m")
     assert loaded.clustering_report_ is None and loaded.n_experts_ == 2
+    np.testing.assert_array_equal(loaded.predict(P), model.predict(P))
+
+
+def test_model_with_a_report_of_an_earlier_auto_still_loads(auto_moe, tmp_path):
+    """A report written by an earlier method of "auto" (other fields) is dropped on load; the
+    groups (labels_) and predictions stay."""
+    model, P, _ = auto_moe
+    model.save(tmp_path / "m")
+    doc_path = tmp_path / "m" / "model.json"
+    doc = json.loads(doc_path.read_text())
+    doc["attributes"]["clustering_report_"] = {"sizes": [1200], "n_jump_edges": 0}
+    doc_path.write_text(json.dumps(doc))
+    loaded = MoE.load(tmp_path / "m")
+    assert loaded.clustering_report_ is None
+    np.testing.assert_array_equal(loaded.labels_, model.labels_)
     np.testing.assert_array_equal(loaded.predict(P), model.predict(P))
 
 
