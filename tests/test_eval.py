@@ -2,6 +2,7 @@
 tables and configs."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from optimal_control.errors import TrajmoeError
 from optimal_control.generate import generate
 
 N = 24
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -153,6 +155,16 @@ def test_configs_load_and_flags_override():
     assert cfg.data.train_n == 500 and cfg.workers == 1 and cfg.data.validation_n == 10000
     with pytest.raises(TrajmoeError, match="no experiment config"):
         ExperimentConfig.load("nosuch")
+
+
+@pytest.mark.parametrize(
+    "path", sorted(str(p.relative_to(ROOT)) for p in ROOT.glob("examples/*/*.toml")
+                   if p.name != "pyproject.toml"))
+def test_example_configs_load_with_their_systems(path):
+    from optimal_control.registry import get_system
+
+    cfg = ExperimentConfig.load(ROOT / path)
+    assert get_system(cfg.system).name and cfg.models
 
 
 def test_huber_matches_its_definition():
