@@ -99,17 +99,17 @@ def found_groups(P: np.ndarray, groups: np.ndarray, path: Path, *, xlabel: str, 
     """The groups ``clustering="auto"`` found, on the plane of two parameter axes (pendulum:
     (θ0, ω0)); with ``reference`` labels of the same samples, a panel of those beside it, and
     with ``regions`` (:func:`moe.clustering.over_split`), a panel of the regions it merged."""
-    panels = {} if reference is None else {reference_title: reference}
+    panels = {} if reference is None else {reference_title: (reference, "groups")}
     if regions is not None:
-        panels["regions before merging"] = regions
-    panels["auto"] = groups
+        panels["before merging"] = (regions, "regions")
+    panels["auto"] = (groups, "groups")
     fig, axs = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 4), squeeze=False)
     i, j = axes
-    for ax, (name, lab) in zip(axs[0], panels.items(), strict=True):
+    for ax, (name, (lab, unit)) in zip(axs[0], panels.items(), strict=True):
         k = int(lab.max()) + 1
         cmap = "tab10" if k <= 10 else "tab20"
         ax.scatter(P[:, i], P[:, j], c=lab % 20, cmap=cmap, s=6, vmin=0, vmax=9 if k <= 10 else 19)
-        ax.set_title(f"{name} ({len(np.unique(lab))} groups)")
+        ax.set_title(f"{name} ({len(np.unique(lab))} {unit})")
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
     return _save(fig, path)
