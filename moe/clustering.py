@@ -508,7 +508,7 @@ def find_continuous_groups(
     min_size = max(2, int(np.ceil(min_group_fraction * n)))
     labels, n_small = _merge_small(labels, region, tests, min_size)
     kept_apart = _final_borders(labels, region, tests)
-    labels = _vote(labels, _features(g))
+    labels = _vote(labels, _features(g), g.src, g.dst)
     # number the groups in order of their first sample, so that equal input gives equal labels
     _, first = np.unique(labels, return_index=True)
     order = np.argsort(np.argsort(first))
@@ -568,23 +568,33 @@ def _merge_small(labels: np.ndarray, region: np.ndarray,
         labels = np.unique(np.where(labels == small, other, labels), return_inverse=True)[1]
 
 
-def _vote(labels: np.ndarray, features: np.ndarray) -> np.ndarray:
-    """Relabel every sample by the majority of its nearest neighbours in the over-split's
-    features [P, Z] (its own label breaking ties), until nothing changes (at most VOTE_SWEEPS
-    times): a region's border follows k-means' cells, not the jump, and where a cell reaches
-    across a jump its samples have their nearest neighbours in [P, Z] on their own side."""
+def _vote(labels: np.ndarray, features: np.ndarray, src: np.ndarray,
+          dst: np.ndarray) -> np.ndarray:
+    """Relabel the samples near a group border (within one edge of an edge between groups)
+    by the majority of their nearest neighbours in the over-split's features [P, Z] (their own
+    label breaking ties), until nothing changes (at most VOTE_SWEEPS times): a region's border
+    follows k-means' cells, not the jump, and where a cell reaches across a jump its samples
+    have their nearest neighbours in [P, Z] on their own side."""
     n = len(labels)
+    near = np.zeros(n, dtype=bool)
+    cross = labels[src] != labels[dst]
+    near[src[cross]] = near[dst[cross]] = True
+    near[src[near[dst]]] = near[dst[near[src]]] = True
+    voters = np.flatnonzero(near)
+    if len(voters) == 0:
+        return labels
     nn = NearestNeighbors(n_neighbors=min(N_NEIGHBORS, n - 1) + 1).fit(features)
-    _, idx = nn.kneighbors(features)
-    rows = np.repeat(np.arange(n), idx.shape[1] - 1)
+    _, idx = nn.kneighbors(features[voters])
+    rows = np.repeat(np.arange(len(voters)), idx.shape[1] - 1)
     for _ in range(VOTE_SWEEPS):
-        counts = np.zeros((n, int(labels.max()) + 1))
+        counts = np.zeros((len(voters), int(labels.max()) + 1))
         np.add.at(counts, (rows, labels[idx[:, 1:]].ravel()), 1.0)
-        counts[np.arange(n), labels] += 0.5
+        counts[np.arange(len(voters)), labels[voters]] += 0.5
         new = counts.argmax(axis=1)
-        if np.array_equal(new, labels):
+        if np.array_equal(new, labels[voters]):
             break
-        labels = new
+        labels = labels.copy()
+        labels[voters] = new
     return labels
 
 
