@@ -122,6 +122,9 @@ VOTE_SWEEPS = 5
 #: A group holding fewer samples than this share of the data is merged into a neighbour group.
 MIN_GROUP_FRACTION = 0.01
 
+#: Edges whose solution distances are computed at once (memory: this many x components).
+EDGE_CHUNK = 65_536
+
 #: Ridge on the (standardised) slopes of the local linear fits, times the samples in the fit.
 RIDGE = 1e-3
 
@@ -354,10 +357,6 @@ def _edge_norms(X: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return out
 
 
-#: Edges whose solution distances are computed at once (memory: this many x components).
-EDGE_CHUNK = 65_536
-
-
 def _local_fit(P: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Ridge-linear fit Z ~ P: (centre, coefficients incl. intercept, leave-one-out RMS error
     norm). The ridge keeps slopes finite where a side is one sample wide in some direction."""
@@ -441,12 +440,7 @@ def _merge(n_regions: int, tests: list[tuple[int, int, int, np.ndarray]], sizes:
     group = np.arange(n_regions)
     merges = []
     while True:
-        borders: dict[tuple[int, int], list[tuple[np.ndarray, int]]] = {}
-        for a, b, edges, ratios in tests:
-            ga, gb = int(group[a]), int(group[b])
-            if ga != gb:
-                borders.setdefault((min(ga, gb), max(ga, gb)), []).append((ratios, edges))
-        summary = {k: _border_median(v) for k, v in borders.items()}
+        summary = _group_borders(group, np.arange(n_regions), tests)
         best = min(summary, key=lambda k: (summary[k][0], k), default=None)
         if best is None or summary[best][0] >= threshold:
             return group, merges
@@ -531,7 +525,8 @@ def find_continuous_groups(
 def _group_borders(labels: np.ndarray, region: np.ndarray,
                    tests: list[tuple[int, int, int, np.ndarray]]) -> dict[tuple[int, int],
                                                                       tuple[float, int]]:
-    """(statistic, edges) of the border between every two bordering groups of ``labels``."""
+    """(statistic, edges) of the border between every two bordering groups of ``labels`` (the
+    group of every sample of ``region``, constant over each region)."""
     of_region = np.zeros(int(region.max()) + 1, dtype=np.int64)
     of_region[region] = labels
     borders: dict[tuple[int, int], list[tuple[np.ndarray, int]]] = {}
