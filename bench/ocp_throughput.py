@@ -15,13 +15,11 @@ subset the full training set would use (``--cold-fraction``; the default matches
     same samples (the first ``--n-solver`` of the training split), every cold start of
     ``system.ocp.starts`` from the same initial guess, tolerance 1e-8 for both, the solvers in
     turn on each start: IPOPT as the generator builds it (compiled C when gcc works,
-    ``Transcription``) against FATROP compiled by CasADi's JIT (gcc), and both on CasADi's
-    interpreted functions. Optimality check per sample on the
+    ``Transcription``) against FATROP compiled by gcc (``optimal_control.fatrop``), and both
+    on CasADi's interpreted functions. Optimality check per sample on the
     cheapest converged start: the same cost (relative 1e-6, the generator's ``IMPROVE_RTOL``),
     which is cheaper otherwise, and the same homotopy class (``system.labels``); convergence rate
-    per start. FATROP needs the decision vector stage by stage (x_0, u_0, x_1, ...) and tf as a
-    state carried along (tf_{k+1} = tf_k), and its gap-closing constraints as x_{k+1} - F(x_k, u_k)
-    ahead of each stage's other constraints; solutions are mapped back to the paper's layout.
+    per start.
     Then warm solves, the generator's sweep step: every sample from the best solution of its
     nearest neighbour (IPOPT with that solution's multipliers, as the generator does; FATROP
     1.1.8 takes no multipliers, so from the primal point, with IPOPT's warm ``mu_init`` and
@@ -92,113 +90,11 @@ def naive_solve(system, x0, goal):
         return float("inf"), False
 
 
-class FatropTranscription:
-    """The OCP of ``system`` in FATROP's stage-wise form (see (d) above), built once."""
-
-    def __init__(self, system, jit: bool = False):
-        import casadi as ca
-
-        if system.ocp.path_constraints is not None:
-            raise SystemExit(f"{system.name}: FATROP's transcription here has no path "
-                             "constraints; benchmark a system without them")
-
-        from optimal_control.ocp import _jit_options
-
-        o = system.ocp
-        nx, nu, N = system.nx, system.nu, o.n_knots
-        self.system, self.nx, self.nu, self.N = system, nx, nu, N
-        f = system.dynamics_function()
-        p = ca.SX.sym("p", 2 * nx)  # x0, target
-        xs = [ca.SX.sym(f"x{k}", nx + 1) for k in range(N)]  # the state, then tf
-        us = [ca.SX.sym(f"u{k}", nu) for k in range(N - 1)]
-        R = ca.diag(ca.DM(o.control_weights))
-        w, g, equality, lbx, ubx = [], [], [], [], []
-        J = o.time_weight * xs[0][nx]
-        for k in range(N):
-            tf_lo, tf_hi = o.tf_bounds if k == 0 else (-np.inf, np.inf)  # tf_k = tf_0
-            w.append(xs[k])
-            lbx += [*o.x_lower, tf_lo]
-            ubx += [*o.x_upper, tf_hi]
-            if k == N - 1:
-                break
-            w.append(us[k])
-            lbx += list(o.u_lower)
-            ubx += list(o.u_upper)
-            x, tf, u = xs[k][:nx], xs[k][nx], us[k]
-            dt = tf / (N - 1)
-            g.append(xs[k + 1] - ca.vertcat(rk4(f, x, u, dt / o.substeps, o.substeps), tf))
-            equality += [True] * (nx + 1)
-            J = J + dt * ca.mtimes([u.T, R, u])
-            if k == 0:  # stage 0's constraint: the initial state
-                g.append(xs[0][:nx] - p[:nx])
-                equality += [False] * nx
-        g.append(xs[N - 1][:nx] - p[nx:])  # terminal target (free entries: infinite bounds)
-        equality += [False] * nx
-        self.ng = len(equality)
-        self.lbx, self.ubx = np.array(lbx, float), np.array(ubx, float)
-        self.targets, self.lbg, self.ubg = [], [], []
-        for goal in o.goals:
-            free = np.array([v is None for v in goal.target])
-            self.targets.append(np.array([0.0 if v is None else float(v) for v in goal.target]))
-            lb, ub = np.zeros(self.ng), np.zeros(self.ng)
-            lb[-nx:] = np.where(free, -np.inf, 0.0)
-            ub[-nx:] = np.where(free, np.inf, 0.0)
-            self.lbg.append(lb)
-            self.ubg.append(ub)
-        nlp = {"x": ca.vertcat(*w), "p": p, "f": J, "g": ca.vertcat(*g)}
-        opts = {"structure_detection": "auto", "equality": equality, "expand": True,
-                "print_time": False, **(_jit_options() if jit else {})}
-        cold = {"print_level": 0, "tol": 1e-8, "max_iter": 1000}
-        # warm starts: FATROP 1.1.8 takes no multipliers (it has no warm_start_init_point
-        # option); the primal point with IPOPT's warm barrier parameter and bound pushes
-        warm = {**cold, "max_iter": 300, "mu_init": 1e-4, "bound_push": 1e-6,
-                "bound_frac": 1e-6}
-        cwd = os.getcwd()
-        with tempfile.TemporaryDirectory() as tmp:  # the interface saves a file in the cwd
-            os.chdir(tmp)
-            try:
-                self.cold = ca.nlpsol("fatrop", "fatrop", nlp, {**opts, "fatrop": cold})
-                self.warm = ca.nlpsol("fatrop_warm", "fatrop", nlp, {**opts, "fatrop": warm})
-            finally:
-                os.chdir(cwd)
-        stage = nx + 1 + nu
-        self.x_idx = np.concatenate([k * stage + np.arange(nx) for k in range(N)])
-        self.u_idx = np.concatenate([k * stage + nx + 1 + np.arange(nu) for k in range(N - 1)])
-        self.tf_idx = np.arange(N) * stage + nx
-        self.nw = N * (nx + 1) + (N - 1) * nu
-
-    def stage_wise(self, z) -> np.ndarray:
-        """A trajectory vector (paper layout) in this NLP's layout."""
-        X, U, tf = self.system.unpack(np.asarray(z)[None])
-        w = np.empty(self.nw)
-        w[self.x_idx], w[self.u_idx], w[self.tf_idx] = X[0].ravel(), U[0].ravel(), tf[0]
-        return w
-
-    def paper(self, w) -> np.ndarray:
-        return self.system.pack(w[self.x_idx].reshape(self.N, self.nx),
-                                w[self.u_idx].reshape(self.N - 1, self.nu), w[self.tf_idx[0]])
-
-    def solve(self, x0, goal: int, w0, lam_x0=None, lam_g0=None):
-        """(converged, cost, iterations, seconds, w, lam_x, lam_g) from ``w0`` (this NLP's
-        layout); with multipliers, the warm-start solver."""
-        warm = lam_x0 is not None
-        args = {"x0": np.clip(w0, self.lbx, self.ubx), "lbx": self.lbx, "ubx": self.ubx,
-                "p": np.concatenate([np.asarray(x0, float), self.targets[goal]]),
-                "lbg": self.lbg[goal], "ubg": self.ubg[goal]}
-        if warm:
-            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
-        solver = self.warm if warm else self.cold
-        t0 = time.perf_counter()
-        try:
-            sol = solver(**args)
-        except RuntimeError:
-            return False, np.inf, 0, time.perf_counter() - t0, None, None, None
-        elapsed = time.perf_counter() - t0
-        stats = solver.stats()
-        w = np.asarray(sol["x"]).ravel()
-        ok = bool(stats.get("success")) and bool(np.all(np.isfinite(w)))
-        return (ok, float(sol["f"]) if ok else np.inf, int(stats["iter_count"]), elapsed, w,
-                np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+#: FATROP's warm solve from a neighbour's solution: it takes no multipliers (no
+#: warm_start_init_point option), so the primal point with IPOPT's warm barrier parameter and
+#: bound pushes.
+FATROP_WARM = {"print_level": 0, "tol": 1e-8, "max_iter": 300, "mu_init": 1e-4,
+               "bound_push": 1e-6, "bound_frac": 1e-6}
 
 
 def compare_solvers(system, P):
@@ -207,40 +103,49 @@ def compare_solvers(system, P):
     in turn on each problem (a change of the machine's load hits all alike); see (d) above."""
     from scipy.spatial import cKDTree
 
+    from optimal_control.fatrop import FatropTranscription
     from optimal_control.ocp import Transcription, compile_library
 
-    t0 = time.perf_counter()
-    fatrop_jit = FatropTranscription(system, jit=True)
-    jit_build = time.perf_counter() - t0
+    if system.ocp.path_constraints is not None:
+        raise SystemExit(f"{system.name}: FATROP's transcription has no path constraints; "
+                         "benchmark a system without them")
+    with tempfile.TemporaryDirectory() as tmp:  # a fresh compile, timed
+        t0 = time.perf_counter()
+        fatrop_lib = compile_library(system, directory=tmp, solver="fatrop")
+        fatrop_build = time.perf_counter() - t0
+        fatrop = FatropTranscription(system, library=fatrop_lib)
     solvers = {"IPOPT": Transcription(system, library=compile_library(system)),
                "IPOPT-interp": Transcription(system), "FATROP-interp": FatropTranscription(system),
-               "FATROP-jit": fatrop_jit}
+               "FATROP-compiled": fatrop}
+    fatrop_warm = {k: tr.nlpsol("warm", FATROP_WARM) for k, tr in solvers.items()
+                   if isinstance(tr, FatropTranscription)}
     starts = system.ocp.starts
     n = len(P)
     cost = {k: np.full((n, len(starts)), np.inf) for k in solvers}
     Z = {k: np.full((n, system.trajectory_dim), np.nan) for k in solvers}
-    best = {k: [None] * n for k in solvers}  # (goal, point in the solver's layout, lam_x, lam_g)
+    best = {k: [None] * n for k in solvers}  # (goal, z, lam_x, lam_g)
     seconds = dict.fromkeys(solvers, 0.0)
     iterations = dict.fromkeys(solvers, 0)
 
-    def run(name, tr, x0, goal, z, lam_x=None, lam_g=None, cold_from=None):
-        """One solve: (converged, cost, iterations, seconds, point, lam_x, lam_g)."""
-        if isinstance(tr, FatropTranscription):
-            w0 = tr.stage_wise(cold_from) if cold_from is not None else z
-            return tr.solve(x0, goal, w0, lam_x, lam_g)
-        r = tr.solve(x0, goal, z if cold_from is None else cold_from, lam_x, lam_g)
+    def run(name, tr, x0, goal, z, lam_x=None, lam_g=None):
+        """One solve from ``z``, warm with multipliers: (converged, cost, iterations, seconds,
+        z, lam_x, lam_g)."""
+        if name in fatrop_warm:
+            r = tr.solve(x0, goal, z, solver=fatrop_warm[name] if lam_x is not None else None)
+        else:
+            r = tr.solve(x0, goal, z, lam_x, lam_g)
         return r.converged, r.cost, r.iterations, r.time, r.z, r.lam_x, r.lam_g
 
     for i, x0 in enumerate(P):
         for s, (goal, guess) in enumerate(starts):
             z0 = solvers["IPOPT"].guess(x0, goal, guess)  # the same initial guess for all
             for name, tr in solvers.items():
-                ok, c, it, t, w, lx, lg = run(name, tr, x0, goal, None, cold_from=z0)
+                ok, c, it, t, w, lx, lg = run(name, tr, x0, goal, z0)
                 seconds[name] += t
                 iterations[name] += it
                 if ok and c < cost[name][i].min():
                     best[name][i] = (goal, w, lx, lg)
-                    Z[name][i] = tr.paper(w) if isinstance(tr, FatropTranscription) else w
+                    Z[name][i] = w
                 if ok:
                     cost[name][i, s] = c
     out = {}
@@ -254,7 +159,7 @@ def compare_solvers(system, P):
                      "iterations": iterations[name],
                      "start_converged": float(np.isfinite(cost[name]).mean()), "best": b,
                      "labels": labels, "codegen": getattr(tr, "library", None) is not None}
-    out["FATROP-jit"]["build_s"] = jit_build
+    out["FATROP-compiled"]["build_s"] = fatrop_build
 
     # warm: sample i from its nearest neighbour j (scaled box) that every solver solved
     lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
@@ -263,8 +168,8 @@ def compare_solvers(system, P):
     tree = cKDTree(scaled[solved])
     pool = np.flatnonzero(solved)
     warm_kinds = {"IPOPT": "IPOPT", "IPOPT-interp": "IPOPT-interp",
-                  "FATROP-interp": "FATROP-interp", "FATROP-jit": "FATROP-jit",
-                  "FATROP-jit-primal": "FATROP-jit"}  # the last: FATROP's cold options
+                  "FATROP-interp": "FATROP-interp", "FATROP-compiled": "FATROP-compiled",
+                  "FATROP-compiled-primal": "FATROP-compiled"}  # the last: FATROP's cold options
     warm = {k: {"cost": np.full(n, np.inf), "seconds": 0.0, "iterations": 0, "solves": 0}
             for k in warm_kinds}
     for i, x0 in enumerate(P):
@@ -276,8 +181,8 @@ def compare_solvers(system, P):
         for kind, name in warm_kinds.items():
             tr = solvers[name]
             goal, w, lx, lg = best[name][j]
-            if kind == "FATROP-jit-primal":
-                ok, c, it, t, *_ = tr.solve(x0, goal, w)
+            if kind == "FATROP-compiled-primal":
+                ok, c, it, t, *_ = run(name, tr, x0, goal, w)
             else:
                 ok, c, it, t, *_ = run(name, tr, x0, goal, w, lx, lg)
             rec = warm[kind]
@@ -298,7 +203,7 @@ def print_solvers(name, P, res):
           f"{'ms/iter':>8s} {'starts conv.':>12s} {'samples conv.':>13s}")
     for key, label in (("IPOPT", "IPOPT (the generator's)"), ("IPOPT-interp", "IPOPT, interpreted"),
                        ("FATROP-interp", "FATROP, interpreted"),
-                       ("FATROP-jit", "FATROP, compiled (JIT)")):
+                       ("FATROP-compiled", "FATROP, compiled (gcc)")):
         r = res[key]
         if key == "IPOPT" and not r["codegen"]:
             label = "IPOPT (no gcc: interpreted)"
@@ -309,8 +214,8 @@ def print_solvers(name, P, res):
               f"{r['start_converged']:12.3f} {np.isfinite(r['best']).mean():13.3f}")
     print(f"like for like, FATROP / IPOPT solves/s: both interpreted "
           f"{res['IPOPT-interp']['seconds'] / res['FATROP-interp']['seconds']:.2f}x, both "
-          f"compiled {res['IPOPT']['seconds'] / res['FATROP-jit']['seconds']:.2f}x "
-          f"(FATROP's JIT build, not timed: {res['FATROP-jit']['build_s']:.0f} s per process)")
+          f"compiled {res['IPOPT']['seconds'] / res['FATROP-compiled']['seconds']:.2f}x "
+          f"(FATROP's compile, not timed: {res['FATROP-compiled']['build_s']:.0f} s, once per machine)")
     warm = res["warm"]
     wb = warm["IPOPT"]
     print(f"warm: each sample from its nearest neighbour's best solution ({wb['solves']} solves "
@@ -320,8 +225,8 @@ def print_solvers(name, P, res):
     for key, label in (("IPOPT", "IPOPT warm (the generator's)"),
                        ("IPOPT-interp", "IPOPT warm, interpreted"),
                        ("FATROP-interp", "FATROP warm, interpreted"),
-                       ("FATROP-jit", "FATROP warm, compiled"),
-                       ("FATROP-jit-primal", "FATROP cold options, compiled")):
+                       ("FATROP-compiled", "FATROP warm, compiled"),
+                       ("FATROP-compiled-primal", "FATROP cold options, compiled")):
         r = warm[key]
         rate = r["solves"] / r["seconds"]
         both = np.isfinite(r["cost"]) & np.isfinite(wb["cost"])
@@ -333,7 +238,7 @@ def print_solvers(name, P, res):
               f"{int((both & (np.abs(c - cb) <= tol)).sum()):>18d} "
               f"{int((both & (c < cb - tol)).sum()):>7d} {int((both & (c > cb + tol)).sum()):>6d}")
     rows = []
-    for a, b in (("FATROP-jit", "IPOPT"), ("FATROP-interp", "IPOPT-interp")):
+    for a, b in (("FATROP-compiled", "IPOPT"), ("FATROP-interp", "IPOPT-interp")):
         ca_, cb = res[a]["best"], res[b]["best"]
         both = np.isfinite(ca_) & np.isfinite(cb)
         tol = 1e-6 * np.maximum(1.0, np.abs(cb))
@@ -430,7 +335,7 @@ def main(argv=None):
     print("\nsystem    n   (c)/(a) samples/s   (c)/(a) solves/s   naive cheaper")
     for r in rows:
         print(f"{r[0]:9s} {r[1]:5d}  {r[8] / r[4]:10.2f}  {r[9] / r[5]:17.2f}   {r[10]}/{r[3]}")
-    print("\nFATROP vs IPOPT (compiled: FATROP's JIT vs the generator's IPOPT; cold: best of the "
+    print("\nFATROP vs IPOPT (compiled: both by gcc; cold: best of the "
           "cold starts per sample)")
     print("system    n  cold solves/s compiled  interpreted  same cost  same class"
           "  FATROP cheaper  IPOPT cheaper  starts conv. F/I"
@@ -441,12 +346,12 @@ def main(argv=None):
         wsec = {k: w[k]["solves"] / w[k]["seconds"] for k in w}
         wconv = {k: np.isfinite(w[k]["cost"]).sum() / max(w[k]["solves"], 1) for k in w}
         r = cmp[0]
-        print(f"{name:9s} {n:3d}  {sec['FATROP-jit'] / sec['IPOPT']:21.2f}x "
+        print(f"{name:9s} {n:3d}  {sec['FATROP-compiled'] / sec['IPOPT']:21.2f}x "
               f"{sec['FATROP-interp'] / sec['IPOPT-interp']:11.2f}x {r[3]:>7d}/{r[2]} "
               f"{r[6]:>8d}/{r[2]} {r[4]:>14d} {r[5]:>14d}   "
-              f"{res['FATROP-jit']['start_converged']:.3f}/{res['IPOPT']['start_converged']:.3f}"
-              f" {wsec['FATROP-jit'] / wsec['IPOPT']:21.2f}x "
-              f"{wconv['FATROP-jit']:.3f}/{wconv['IPOPT']:.3f}")
+              f"{res['FATROP-compiled']['start_converged']:.3f}/{res['IPOPT']['start_converged']:.3f}"
+              f" {wsec['FATROP-compiled'] / wsec['IPOPT']:21.2f}x "
+              f"{wconv['FATROP-compiled']:.3f}/{wconv['IPOPT']:.3f}")
     return 0
 
 

@@ -3,7 +3,7 @@ optimum, and how fast, side by side in one run.
 
 On validation states whose global optimum the experiment's dataset holds (the generator's
 multi-start with neighbour sweeps: the reference cost), every method solves the system's
-compiled NLP (IPOPT) and keeps its best converged solution:
+compiled NLP (IPOPT unless the row names FATROP) and keeps its best converged solution:
 
 - multi-start online: every cold start of the system (each goal, each guess), the best kept:
   what a user without a model runs; its median latency is the baseline of the ratios;
@@ -11,18 +11,21 @@ compiled NLP (IPOPT) and keeps its best converged solution:
 - nearest neighbours (Tang & Hauser's NNOC): the solutions of the 1 and the k nearest training
   states (standardised; scikit-learn) as warm starts;
 - SNN and MoE top-1, MoE top-k (k = its experts), and top-k without the candidates the gate
-  gives less than ``--min-probability``: ``Planner`` (the model's guesses polished).
+  gives less than ``--min-probability``: ``Planner`` (the model's guesses polished);
+- the MoE rows with FATROP polishing (``Planner(..., solver="fatrop")``), on systems without
+  path constraints (FATROP's transcription has none); no FATROP multi-start, as one of its cold
+  starts on the vehicle does not return (``optimal_control.fatrop``).
 
 Per method: the states within 0.1 % of the reference cost, the median and p95 latency per state
 (model query or neighbour search included; each method warmed up on the first state, untimed),
-the median IPOPT iterations (all of a state's solves), and the median latency against the
+the median solver iterations (all of a state's solves), and the median latency against the
 multi-start's.
 
     python bench/planner.py --run runs/pendulum [--n 200] [--moe moe-custom] [--snn snn]
                             [--out planner.json]
 
 ``--run``: an experiment's output directory (``trajmoe run`` / ``reproduce``: data/train,
-data/validation, models/). One process, one thread of IPOPT: latencies are per state, sequential.
+data/validation, models/). One process, one thread of the solver: latencies are per state, sequential.
 """
 
 from __future__ import annotations
@@ -63,7 +66,8 @@ def main(argv=None) -> int:
     ap.add_argument("--run", type=Path, required=True, help="an experiment's output directory")
     ap.add_argument("--n", type=int, default=200, help="validation states (the first n) [200]")
     ap.add_argument("--moe", default="moe-custom", help="MoE model id in RUN/models")
-    ap.add_argument("--snn", default="snn", help="SNN model id in RUN/models")
+    ap.add_argument("--snn", default="snn", help="SNN model id in RUN/models (its row is left "
+                    "out when there is none)")
     ap.add_argument("--neighbours", type=int, default=5, help="k of the k-NN warm start [5]")
     ap.add_argument("--min-probability", type=float, default=0.02,
                     help="the top-k row that skips candidates the gate gives less [0.02]")
@@ -78,13 +82,24 @@ def main(argv=None) -> int:
     rows = np.flatnonzero(val.converged)[: args.n]
     states, reference = val.P[rows], val.cost[rows]
     moe = load_model(args.run / "models" / args.moe)
-    snn = load_model(args.run / "models" / args.snn)
     k_top = moe.n_experts_
-    planners = {"snn": Planner(system, snn), f"{args.moe} top-1": Planner(system, moe),
+    planners = {}
+    if (args.run / "models" / args.snn).is_dir():
+        planners["snn"] = Planner(system, load_model(args.run / "models" / args.snn))
+    else:
+        print(f"no SNN at {args.run / 'models' / args.snn}: its row is left out")
+    planners.update({f"{args.moe} top-1": Planner(system, moe),
                 f"{args.moe} top-{k_top}": Planner(system, moe, candidates=k_top),
                 f"{args.moe} top-{k_top}, p >= {args.min_probability:g}": Planner(
-                    system, moe, candidates=k_top, min_probability=args.min_probability)}
-    tr = planners["snn"].transcription
+                    system, moe, candidates=k_top, min_probability=args.min_probability)})
+    fatrop = system.ocp.path_constraints is None
+    if fatrop:
+        planners.update({
+            f"{args.moe} top-1 (FATROP)": Planner(system, moe, solver="fatrop"),
+            f"{args.moe} top-{k_top}, p >= {args.min_probability:g} (FATROP)": Planner(
+                system, moe, candidates=k_top, min_probability=args.min_probability,
+                solver="fatrop")})
+    tr = planners[f"{args.moe} top-1"].transcription
     conv = train.converged
     mean, std = train.P[conv].mean(axis=0), train.P[conv].std(axis=0) + 1e-12
     nn = NearestNeighbors(n_neighbors=args.neighbours).fit((train.P[conv] - mean) / std)
@@ -116,6 +131,7 @@ def main(argv=None) -> int:
                "1-NN warm start": neighbours(1),
                f"{args.neighbours}-NN warm start": neighbours(args.neighbours),
                **{name: planned(p) for name, p in planners.items()}}
+
     results = {}
     for name, method in methods.items():
         cost, its, secs = np.empty(len(states)), np.empty(len(states)), np.empty(len(states))
@@ -134,12 +150,12 @@ def main(argv=None) -> int:
     base = results["multi-start online"]["median_ms"]
     print(f"{system.name}: {len(states)} validation states of {args.run}, reference: the "
           "dataset's cost (multi-start with neighbour sweeps)")
-    head = (f"{'method':<32}{'within 0.1 %':>14}{'median ms':>11}{'p95 ms':>9}"
+    head = (f"{'method':<44}{'within 0.1 %':>14}{'median ms':>11}{'p95 ms':>9}"
             f"{'median its':>12}{'latency / multi-start':>23}")
     print(head + "\n" + "-" * len(head))
     for name, r in results.items():
         r["latency_ratio"] = r["median_ms"] / base
-        print(f"{name:<32}{r['within']:>7}/{r['n']:<6}{r['median_ms']:>11.2f}{r['p95_ms']:>9.1f}"
+        print(f"{name:<44}{r['within']:>7}/{r['n']:<6}{r['median_ms']:>11.2f}{r['p95_ms']:>9.1f}"
               f"{r['median_iterations']:>12.0f}{r['latency_ratio']:>23.3f}")
     if args.out is not None:
         args.out.write_text(json.dumps({"system": system.name, "run": str(args.run),

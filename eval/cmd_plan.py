@@ -1,4 +1,4 @@
-"""``trajmoe plan``: optimal trajectories from states, the model's guesses polished by IPOPT."""
+"""``trajmoe plan``: optimal trajectories from states, the model's guesses polished by the solver."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "plan",
         help="the optimal trajectory from each state: a model's guesses polished by the solver",
         description="For each state, the trajectories of the model's k most probable experts "
-        "(--candidates; an SNN gives one) warm start the system's compiled NLP (IPOPT); the "
+        "(--candidates; an SNN gives one) warm start the system's compiled NLP (--solver); the "
         "best converged solution is kept, with its cost, goal, iterations, latency and which "
         "candidate won. When none converges the system's cold starts run, and the result says "
         "so. With --data, the states are a dataset's and each plan's cost is compared with "
@@ -32,6 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--min-probability", type=float, default=0.0, metavar="P",
                    help="skip the candidates after the first whose gate probability is below P "
                    "[0: polish every candidate]")
+    p.add_argument("--solver", choices=("ipopt", "fatrop"), default="ipopt",
+                   help="the NLP solver: IPOPT, or FATROP (stage-wise Riccati; OCPs without "
+                   "path constraints) [ipopt]")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes polishing the plans (the model is queried once) [1]")
     p.add_argument("--out", type=Path, metavar="FILE.npz",
                    help="write the plans (z, cost, converged, goal, candidate, expert, "
                    "iterations, seconds, cold) here")
@@ -70,20 +75,25 @@ def cmd_plan(args) -> int:
                 from None
     if args.out is not None:
         args_.writable_file(args.out, "--out")
+    if args.workers < 1:
+        raise TrajmoeError(f"--workers must be >= 1, got {args.workers}")
     planner = Planner(system, model, candidates=args.candidates,
-                      min_probability=args.min_probability, codegen=not args.no_codegen)
+                      min_probability=args.min_probability, solver=args.solver,
+                      codegen=not args.no_codegen)
     states = planner.check_states(states)
     from tqdm import tqdm
 
     bar = tqdm(total=len(states), desc="planning", unit="state")
     try:
-        plans = planner.plan_batch(states, progress=lambda k: bar.update(k - bar.n))
+        plans = planner.plan_batch(states, workers=args.workers,
+                                   progress=lambda k: bar.update(k - bar.n))
     finally:
         bar.close()
     cost = np.array([p.cost for p in plans])
     seconds = np.array([p.seconds for p in plans])
     summary = {
         "system": system.name, "model": str(args.model), "candidates": args.candidates,
+        "solver": args.solver, "workers": args.workers,
         "n": len(plans), "converged": int(sum(p.converged for p in plans)),
         "cold_fallbacks": int(sum(p.cold for p in plans)),
         "median_ms": float(np.median(seconds) * 1e3) if len(plans) else None,
@@ -109,7 +119,7 @@ def cmd_plan(args) -> int:
         lines = [f"{summary['converged']}/{summary['n']} planned ({summary['cold_fallbacks']} "
                  f"by the cold starts), median {summary['median_ms']:.1f} ms, p95 "
                  f"{summary['p95_ms']:.1f} ms, median {summary['median_iterations']:.0f} "
-                 "IPOPT iterations"]
+                 f"{'FATROP' if args.solver == 'fatrop' else 'IPOPT'} iterations"]
         if reference is not None:
             lines.append(f"within 0.1 % of the dataset's cost: {summary['within_0_1_percent']}"
                          f" of {summary['reference_n']}")

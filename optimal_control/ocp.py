@@ -24,6 +24,9 @@ import numpy as np
 
 from optimal_control.system import System, rk4
 
+#: The NLP solvers a plan can be polished with (the generator uses IPOPT).
+SOLVERS = ("ipopt", "fatrop")
+
 #: IPOPT return statuses that count as converged.
 CONVERGED = frozenset({"Solve_Succeeded"})
 
@@ -239,9 +242,11 @@ def cache_dir() -> str:
 
 
 def compile_library(system: System, directory: str | None = None, flags=("-O1",),
-                    on_compile=None) -> str | None:
+                    on_compile=None, solver: str = "ipopt") -> str | None:
     """Generate C code for the NLP functions of ``system`` and compile it with gcc (once per
     machine: the shared library is cached under ``directory`` by the hash of its source).
+    ``solver``: the layout of the NLP, ``"ipopt"`` (``Transcription``) or ``"fatrop"``
+    (``optimal_control.fatrop.FatropTranscription``, stage by stage).
 
     Returns the library path, or None when no working compiler is available (callers then
     fall back to CasADi's interpreted functions, which are ~1.5-2x slower). ``on_compile()`` is
@@ -255,9 +260,16 @@ def compile_library(system: System, directory: str | None = None, flags=("-O1",)
 
     if shutil.which("gcc") is None:
         return None
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
     directory = directory or cache_dir()
     os.makedirs(directory, exist_ok=True)
-    tr = Transcription(system)
+    if solver == "fatrop":
+        from optimal_control.fatrop import FatropTranscription
+
+        tr = FatropTranscription(system)
+    else:
+        tr = Transcription(system)
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         src = os.path.join(tmp, "nlp.c")
         cwd = os.getcwd()
@@ -268,7 +280,8 @@ def compile_library(system: System, directory: str | None = None, flags=("-O1",)
             os.chdir(cwd)
         code = open(src, "rb").read()
         key = hashlib.sha256(code + " ".join(flags).encode() + ca.__version__.encode())
-        lib = os.path.join(directory, f"{system.name}-{key.hexdigest()[:16]}.so")
+        prefix = system.name if solver == "ipopt" else f"{system.name}-{solver}"
+        lib = os.path.join(directory, f"{prefix}-{key.hexdigest()[:16]}.so")
         if os.path.exists(lib):
             return lib
         out = os.path.join(tmp, "nlp.so")

@@ -7,7 +7,10 @@ knot is nearest to) and returns the best converged solution. When none converges
 cold starts run (every goal, every guess), and the plan says so. The model is duck-typed
 (``predict``, optionally ``predict_top``), so this module imports no learning code.
 ``Planner(system, None)`` has no model: it plans by cold starts alone, and as a tracker's
-replanner it re-solves from the rest of the plan alone (the oracle's replanning).
+replanner it re-solves from the rest of the plan alone (the oracle's replanning). The solver is
+IPOPT or FATROP (``solver="fatrop"``: ``optimal_control.fatrop``, for OCPs without path
+constraints) polishes; the cold starts are IPOPT's. ``plan_batch(states, workers=n)`` polishes on ``n`` processes, each building the
+system's NLP once; the model is queried once, in the calling process.
 """
 
 from __future__ import annotations
@@ -27,9 +30,9 @@ __all__ = ["Plan", "Planner"]
 class Plan:
     """One planned state: the best solution ``z`` and its ``cost`` (inf when nothing
     converged), its ``goal``, which ``candidate`` won (its rank among the model's guesses, -1
-    for a cold start) and that candidate's ``expert`` (-1 without experts), the winner's IPOPT
+    for a cold start) and that candidate's ``expert`` (-1 without experts), the winner's solver
     ``iterations`` and those of every solve (``total_iterations``), the wall ``seconds`` of the
-    whole plan (model and solves), and ``cold``: the cold starts ran because no guess
+    whole plan (the model's query and the solves; in a batch, the solves), and ``cold``: the cold starts ran because no guess
     converged."""
 
     z: np.ndarray
@@ -56,14 +59,17 @@ class Planner:
             1 … the model's experts (an SNN: 1).
         min_probability: of those, the ones after the first whose gate probability is below
             this are skipped (0: every candidate is polished).
+        solver: the polish's, ``"ipopt"`` or ``"fatrop"`` (an OCP without path
+            constraints); the cold starts are IPOPT's.
         codegen: solve with the system's NLP compiled by gcc (cached per machine; falls back
             to CasADi's interpreted functions without a compiler).
         cold_fallback: run the system's cold starts when no guess converges.
     """
 
     def __init__(self, system: System, model, *, candidates: int = 1,
-                 min_probability: float = 0.0, codegen: bool = True, cold_fallback: bool = True):
-        from optimal_control.ocp import Transcription, compile_library
+                 min_probability: float = 0.0, solver: str = "ipopt", codegen: bool = True,
+                 cold_fallback: bool = True):
+        from optimal_control.ocp import SOLVERS, Transcription, compile_library
 
         if model is not None:
             self._check_model(system, model)
@@ -73,11 +79,18 @@ class Planner:
                                f"experts), got {candidates!r}")
         if not (0.0 <= float(min_probability) <= 1.0):
             raise TrajmoeError(f"min_probability must be in [0, 1], got {min_probability!r}")
+        if solver not in SOLVERS:
+            raise TrajmoeError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         self.system, self.model, self.candidates = system, model, int(candidates)
         self.min_probability = float(min_probability)
-        self.cold_fallback = bool(cold_fallback)
+        self.solver, self.codegen, self.cold_fallback = solver, bool(codegen), bool(cold_fallback)
         library = compile_library(system) if codegen else None
-        self.transcription = Transcription(system, library=library)
+        self.transcription = self.cold_transcription = Transcription(system, library=library)
+        if solver == "fatrop":  # FATROP polishes; the cold starts stay IPOPT's (see fatrop.py)
+            from optimal_control.fatrop import FatropTranscription
+
+            library = compile_library(system, solver="fatrop") if codegen else None
+            self.transcription = FatropTranscription(system, library=library)
 
     @staticmethod
     def _check_model(system: System, model) -> None:
@@ -115,17 +128,50 @@ class Planner:
         experts, Z = self.guesses(x0[None])
         return self._polish(x0, experts[0], Z[0], t0)
 
-    def plan_batch(self, states, *, progress=None) -> list[Plan]:
-        """The plans of ``states`` (n, nx), one after another (the model's guesses in one
-        batch); ``progress(k)``: k plans done."""
+    def plan_batch(self, states, *, workers: int = 1, progress=None) -> list[Plan]:
+        """The plans of ``states`` (n, nx), the model's guesses in one batch; ``workers``
+        processes polish them (1: one after another, here); ``progress(k)``: k plans done."""
         states = self.check_states(states)
+        if not (isinstance(workers, int | np.integer) and workers >= 1):
+            raise TrajmoeError(f"workers must be a whole number >= 1, got {workers!r}")
         experts, Z = self.guesses(states)
-        out = []
-        for i, x0 in enumerate(states):
-            out.append(self._polish(x0, experts[i], Z[i], time.perf_counter()))
-            if progress is not None:
-                progress(i + 1)
+        if workers == 1 or len(states) == 1:
+            out = []
+            for i, x0 in enumerate(states):
+                out.append(self._polish(x0, experts[i], Z[i], time.perf_counter()))
+                if progress is not None:
+                    progress(i + 1)
+            return out
+        from optimal_control.backends import LocalBackend
+
+        spec = self._worker_spec()
+        chunks = np.array_split(np.arange(len(states)), min(len(states), 4 * workers))
+        tasks = ((spec, idx, states[idx], experts[idx], Z[idx]) for idx in chunks)
+        out, done = [None] * len(states), 0
+        with LocalBackend(workers) as backend:
+            for idx, plans in backend.imap_unordered(_polish_chunk, tasks):
+                for i, plan in zip(idx, plans, strict=True):
+                    out[i] = plan
+                done += len(idx)
+                if progress is not None:
+                    progress(done)
         return out
+
+    def _worker_spec(self) -> tuple:
+        """What a worker process rebuilds this planner's solver from: the system's spec (its
+        name, checked to rebuild the same system) and the solver's settings."""
+        from optimal_control.registry import get_system
+
+        try:
+            same = get_system(self.system.name).settings_hash() == self.system.settings_hash()
+        except TrajmoeError:
+            same = False
+        if not same:
+            raise TrajmoeError(f"{self.system.name}: worker processes rebuild a system by its "
+                               "registered name, and this one is not registered as it is; "
+                               "plan with workers=1")
+        return (self.system.name, self.system.settings_hash(), self.solver, self.codegen,
+                self.cold_fallback)
 
     def replan(self, states, warm) -> list[Plan]:
         """Re-solves from ``states`` (n, nx) of rollouts under way: each from ``warm`` (n, m),
@@ -150,7 +196,7 @@ class Planner:
         return {"model": "none" if self.model is None else type(self.model).__name__,
                 "model_metadata": {k: meta[k] for k in sorted(meta) if k not in drop},
                 "candidates": self.candidates, "min_probability": self.min_probability,
-                "cold_fallback": self.cold_fallback, "solver": "ipopt"}
+                "cold_fallback": self.cold_fallback, "solver": self.solver}
 
     # -----------------------------------------------------------------------------------------
     def check_states(self, states) -> np.ndarray:
@@ -177,7 +223,7 @@ class Planner:
         if cold:
             for goal in range(len(self.system.ocp.goals)):
                 for guess in self.system.ocp.guesses:
-                    r = tr.solve_cold(x0, goal, guess)
+                    r = self.cold_transcription.solve_cold(x0, goal, guess)
                     total += r.iterations
                     if r.converged and (best is None or r.cost < best[0].cost):
                         best = (r, goal, -1, -1)
@@ -188,3 +234,21 @@ class Planner:
         r, goal, rank, expert = best
         return Plan(r.z, r.cost, True, goal, rank, expert, r.iterations, total, seconds, cold,
                     r.status)
+
+
+_WORKER_PLANNERS: dict[tuple, Planner] = {}
+
+
+def _polish_chunk(task) -> tuple[np.ndarray, list[Plan]]:
+    """A worker's share of ``Planner.plan_batch``: its states polished from their guesses by a
+    model-free planner built once per process."""
+    spec, idx, states, experts, Z = task
+    planner = _WORKER_PLANNERS.get(spec)
+    if planner is None:
+        from optimal_control.registry import get_system
+
+        name, _, solver, codegen, cold_fallback = spec
+        planner = _WORKER_PLANNERS[spec] = Planner(get_system(name), None, solver=solver,
+                                                   codegen=codegen, cold_fallback=cold_fallback)
+    return idx, [planner._polish(x0, experts[i], Z[i], time.perf_counter())
+                 for i, x0 in enumerate(states)]

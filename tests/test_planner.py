@@ -77,6 +77,35 @@ def test_top_two_finds_the_optimum_where_the_top_expert_is_of_the_wrong_class(pe
     assert confident.plan(x0).cost == pytest.approx(one.cost, rel=1e-9)
 
 
+def test_fatrop_polishes_to_ipopts_optimum_and_refuses_path_constraints(pendulum):
+    system, x0, sols = pendulum
+    best = min(sols, key=lambda s: s.cost)
+    model = Guesses(system, [s.z for s in sols], order=[0, 1])
+    plan = Planner(system, model, candidates=2, solver="fatrop", codegen=False).plan(x0)
+    assert plan.converged and plan.cost == pytest.approx(best.cost, rel=1e-7)
+    np.testing.assert_allclose(plan.z, best.z, atol=1e-5)
+    assert plan.iterations <= 4  # no multipliers: a few more than IPOPT's polish
+    with pytest.raises(TrajmoeError, match="quadrotor: FATROP is not supported for an OCP "
+                       "with path constraints"):
+        Planner(get_system("quadrotor"), None, solver="fatrop", codegen=False)
+    with pytest.raises(TrajmoeError, match="solver must be one of ipopt, fatrop"):
+        Planner(system, model, solver="snopt", codegen=False)
+
+
+def test_a_batch_on_two_worker_processes_plans_as_one_does(pendulum):
+    system, _, sols = pendulum
+    model = Guesses(system, [s.z for s in sols], order=[1, 0])
+    planner = Planner(system, model, candidates=2, codegen=False)
+    states = np.random.default_rng(1).uniform(-1, 1, (6, 2))
+    done = []
+    one = planner.plan_batch(states)
+    two = planner.plan_batch(states, workers=2, progress=done.append)
+    assert [p.cost for p in two] == pytest.approx([p.cost for p in one], rel=1e-9)
+    assert [p.candidate for p in two] == [p.candidate for p in one] and done[-1] == 6
+    with pytest.raises(TrajmoeError, match="workers must be a whole number >= 1"):
+        planner.plan_batch(states, workers=0)
+
+
 def test_no_converged_guess_falls_back_to_the_cold_starts(pendulum):
     system, x0, sols = pendulum
     model = Guesses(system, [np.full(system.trajectory_dim, np.nan)], order=[0])
@@ -128,6 +157,7 @@ def test_cli_plan_writes_the_plans_and_refuses_bad_input_in_one_line(tmp_path, c
         assert f["z"].shape == (3, system.trajectory_dim) and f["converged"].all()
     for flags, message in (
         (("--candidates", "0"), "candidates must be a whole number in [1, 1]"),
+        (("--workers", "0"), "--workers must be >= 1, got 0"),
         (("--states", tmp_path / "wide.npy"), "a state of pendulum has 2 entries"),
     ):
         np.save(tmp_path / "wide.npy", np.zeros((2, 3)))
