@@ -17,7 +17,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CHECKED = {"optimal_control": ["optimal_control/systems"], "tracking": [], "moe": [],
            "eval": ["eval/configs"]}
 #: (file, string) pairs that are not a state's name: CasADi's NLP keys {"x", "p", "f", "g"}
-ALLOWED = {("optimal_control/ocp.py", "x")}
+#: and FATROP's stage variables
+ALLOWED = {("optimal_control/ocp.py", "x"), ("optimal_control/fatrop.py", "x")}
 
 
 def _names():
