@@ -6,6 +6,7 @@ The acrobot tests need the example plugin (``pip install -e examples/trajmoe-acr
 """
 
 import dataclasses
+import os
 import textwrap
 
 import numpy as np
@@ -191,11 +192,12 @@ def test_the_acrobots_oracle_replans_from_the_rest_of_its_plan(acrobot):
     """Re-solving from the rest of the plan alone (``Planner(system, None)``, the oracle's
     replanning row) swings the acrobot up as well as TVLQR does, re-solving as it goes."""
     from optimal_control.planner import Planner
-    from tracking.physics_check import exact_solutions
 
-    P = acrobot.parameters("validation", 3, 0)
-    Z, conv, *_ = exact_solutions(acrobot, P)
-    assert conv.all()
+    # exact plans of the generator (the auto regression fixture's first training samples):
+    # solving them here costs ~18 s a state
+    with np.load(os.path.join(os.path.dirname(__file__), "data", "auto", "acrobot.npz")) as f:
+        assert str(f["settings_hash"]) == acrobot.settings_hash()
+        P, Z = f["P"][:3].astype(float), f["Z"][:3].astype(float)
     tracker = Tracker(acrobot)
     plain = tracker.rollout_batch(P, Z, workers=1)
     replanning = tracker.replace(replanner=Planner(acrobot, None, codegen=False), replan_every=1.0)

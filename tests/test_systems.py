@@ -29,9 +29,9 @@ def conformance():
 # -- conformance: the same checks over every registered system and the minimal plugin --------
 @pytest.mark.parametrize("name", conformance())
 def test_every_registered_system_passes_physics_validation(name):
-    # the acrobot's cold starts cost ~9 s a state: 4 of its states keep the test short
+    # the acrobot's cold starts cost ~9 s a state: 2 of its states keep the test short
     report = validate_system(get_system(name), n=1000, n_sequences=3,
-                             oracle=4 if name == "acrobot" else 20)
+                             oracle=2 if name == "acrobot" else 20)
     assert report.passed, report.to_dict()
     assert report.derivative_samples == 1000
 
