@@ -50,7 +50,8 @@ def measure(name: str, solver: str, n: int) -> dict:
                     ok.append(r.converged)
     solve = float(np.median(solve_s))
     it = float(np.median(iters))
-    return {"system": name, "solver": solver, "knots": system.n_knots, "substeps": system.ocp.substeps,
+    return {"system": name, "solver": solver, "knots": system.n_knots,
+            "substeps": system.ocp.substeps,
             "starts": len(solve_s), "compile_s": compile_s, "guess_s": float(np.median(guess_s)),
             "solve_s": solve, "per_knot_ms": 1e3 * solve / system.n_knots, "iterations": it,
             "per_iteration_ms": 1e3 * float(np.sum(solve_s)) / max(float(np.sum(iters)), 1.0),

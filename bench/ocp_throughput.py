@@ -215,7 +215,8 @@ def print_solvers(name, P, res):
     print(f"like for like, FATROP / IPOPT solves/s: both interpreted "
           f"{res['IPOPT-interp']['seconds'] / res['FATROP-interp']['seconds']:.2f}x, both "
           f"compiled {res['IPOPT']['seconds'] / res['FATROP-compiled']['seconds']:.2f}x "
-          f"(FATROP's compile, not timed: {res['FATROP-compiled']['build_s']:.0f} s, once per machine)")
+          f"(FATROP's compile, not timed: {res['FATROP-compiled']['build_s']:.0f} s, "
+          "once per machine)")
     warm = res["warm"]
     wb = warm["IPOPT"]
     print(f"warm: each sample from its nearest neighbour's best solution ({wb['solves']} solves "

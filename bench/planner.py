@@ -25,7 +25,8 @@ multi-start's.
                             [--out planner.json]
 
 ``--run``: an experiment's output directory (``trajmoe run`` / ``reproduce``: data/train,
-data/validation, models/). One process, one thread of the solver: latencies are per state, sequential.
+data/validation, models/). One process, one thread of the solver: latencies are per state,
+sequential.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``trajmoe plan``: optimal trajectories from states, the model's guesses polished by the solver."""
+"""``trajmoe plan``: optimal trajectories from states, a model's guesses polished by the solver."""
 
 from __future__ import annotations
 

@@ -7,10 +7,10 @@ knot is nearest to) and returns the best converged solution. When none converges
 cold starts run (every goal, every guess), and the plan says so. The model is duck-typed
 (``predict``, optionally ``predict_top``), so this module imports no learning code.
 ``Planner(system, None)`` has no model: it plans by cold starts alone, and as a tracker's
-replanner it re-solves from the rest of the plan alone (the oracle's replanning). The solver is
-IPOPT or FATROP (``solver="fatrop"``: ``optimal_control.fatrop``, for OCPs without path
-constraints) polishes; the cold starts are IPOPT's. ``plan_batch(states, workers=n)`` polishes on ``n`` processes, each building the
-system's NLP once; the model is queried once, in the calling process.
+replanner it re-solves from the rest of the plan alone (the oracle's replanning). IPOPT or
+FATROP (``solver="fatrop"``: ``optimal_control.fatrop``, for OCPs without path constraints)
+polishes; the cold starts are IPOPT's. ``plan_batch(states, workers=n)`` polishes on ``n``
+processes, each building the system's NLP once; the model is queried once, in the caller.
 """
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ class Plan:
     converged), its ``goal``, which ``candidate`` won (its rank among the model's guesses, -1
     for a cold start) and that candidate's ``expert`` (-1 without experts), the winner's solver
     ``iterations`` and those of every solve (``total_iterations``), the wall ``seconds`` of the
-    whole plan (the model's query and the solves; in a batch, the solves), and ``cold``: the cold starts ran because no guess
-    converged."""
+    whole plan (the model's query and the solves; in a batch, the solves), and ``cold``: the
+    cold starts ran because no guess converged."""
 
     z: np.ndarray
     cost: float
