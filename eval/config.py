@@ -19,8 +19,8 @@ Layout (every table optional except ``system`` and ``[[models]]``)::
     [[models]]  id, model ("snn" | "moe"), paper = {...}, labels (custom MoE: a labeling of the
                 system), k (MoE: experts), and any parameter of the estimator (``get_params()``)
     [[planners]] id, model (a [[models]] row, or "oracle"), candidates, min_probability,
-                replan_every: the row's guesses polished by the solver, tracked (and re-solved
-                in MuJoCo)
+                replan_every, solver: the row's guesses polished by the solver, tracked (and
+                re-solved in MuJoCo)
 
 An unknown key anywhere is a TrajmoeError naming the key, the file and the nearest valid key.
 Every key with its default and meaning: docs/configs.md (``eval.config_reference`` writes it).
@@ -39,6 +39,7 @@ from typing import Any
 
 from optimal_control.errors import TrajmoeError
 from optimal_control.generate import GeneratorSettings
+from optimal_control.ocp import SOLVERS
 
 KINDS = ("snn", "moe")
 #: Keys of a [[models]] row that are the experiment's, not the estimator's.
@@ -228,6 +229,8 @@ class PlannerSpec:
         replan_every: Seconds between re-solves of a plan in MuJoCo (warm started from the
             rest of the plan and from the model's guesses at the state reached); unset: the
             plan of the initial state is tracked to the end.
+        solver: The polish's NLP solver, "ipopt" or "fatrop" (an OCP without path
+            constraints); the cold starts are IPOPT's.
     """
 
     id: str
@@ -235,6 +238,7 @@ class PlannerSpec:
     candidates: int = 1
     min_probability: float = 0.0
     replan_every: float | None = None
+    solver: str = "ipopt"
 
 
 @dataclass(frozen=True)
@@ -453,6 +457,9 @@ def _planners_section(raw: dict, source: str, model_ids: set[str]) -> tuple[Plan
                                   or not 0 < every < float("inf")):
             raise TrajmoeError(f"{where} ({pid!r}): replan_every must be a positive number of "
                                f"seconds, got {every!r}")
+        if spec.solver not in SOLVERS:
+            raise TrajmoeError(f"{where} ({pid!r}): solver must be one of "
+                               f"{', '.join(SOLVERS)}, got {spec.solver!r}")
         out.append(spec)
     return tuple(out)
 

@@ -294,9 +294,11 @@ def planned_source(spec, system: System, models: dict, exact: np.ndarray) -> Pla
     from optimal_control.planner import Planner
 
     if spec.model == ORACLE:
-        return Planned(Planner(system, None), spec.replan_every, plans=exact)
+        return Planned(Planner(system, None, solver=spec.solver), spec.replan_every,
+                       plans=exact)
     return Planned(Planner(system, models[spec.model], candidates=spec.candidates,
-                           min_probability=spec.min_probability), spec.replan_every)
+                           min_probability=spec.min_probability, solver=spec.solver),
+                   spec.replan_every)
 
 
 def planner_key(spec, models: dict) -> dict:
@@ -336,7 +338,7 @@ def planner_row(spec, ev: Evaluation, oracle_success: int) -> dict:
         "reasons": res.counts(), "fit_seconds": None, "classifier_accuracy": None,
         "planner": {"model": spec.model, "candidates": spec.candidates,
                     "min_probability": spec.min_probability,
-                    "replan_every": spec.replan_every,
+                    "replan_every": spec.replan_every, "solver": spec.solver,
                     "re_solves_per_rollout": float(np.mean(res.replans)),
                     "plan_seconds_per_rollout": float(np.mean(res.plan_seconds)),
                     "plan_ms_per_control_step": float(

@@ -103,6 +103,7 @@ def test_replanning_settings_are_checked(optimal):
 TINY = TINY_PENDULUM + """[[planners]]
 id = "snn-polished"
 model = "snn"
+solver = "fatrop"
 [[planners]]
 id = "snn-replan"
 model = "snn"
@@ -129,6 +130,7 @@ def _config(tmp_path, text=TINY):
     ('replan_every = 0.5', 'replan_every = -1', "replan_every must be a positive"),
     ('replan_every = 0.5', 'replan_every = inf', "replan_every must be a positive"),
     ('replan_every = 0.5', 'candidates = 0', "candidates must be an integer >= 1"),
+    ('solver = "fatrop"', 'solver = "snopt"', "solver must be one of ipopt, fatrop"),
     ('replan_every = 0.5', 'replan_evry = 0.5', "did you mean 'replan_every'"),
     ('models = ["snn-replan",', 'models = ["snn-other",', "no [[models]] row 'snn-other'"),
 ])
@@ -169,6 +171,7 @@ def test_planner_rows_in_an_experiment_and_a_study(tmp_path):
     assert polished["success"] >= snn["success"] and polished["n"] == 12
     assert replan["planner"]["re_solves_per_rollout"] > 1
     assert polished["planner"]["re_solves_per_rollout"] == 0
+    assert (polished["planner"]["solver"], replan["planner"]["solver"]) == ("fatrop", "ipopt")
     assert replan["planner"]["plan_ms_per_control_step"] > 0
     md = (out / "pendulum.md").read_text()
     assert "## Planners" in md and "| snn-replan | snn | 1 | 0.5 s |" in md
