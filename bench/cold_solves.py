@@ -35,14 +35,16 @@ def measure(name: str, solver: str, n: int) -> dict:
         t0 = time.perf_counter()
         library = compile_library(system, directory=tmp, solver=solver)
         compile_s = time.perf_counter() - t0
-        kind = FatropTranscription if solver == "fatrop" else Transcription
-        tr = kind(system, library=library)
+        if solver == "fatrop":  # IPOPT's transcription makes the same cold guesses
+            tr, guesser = FatropTranscription(system, library=library), Transcription(system)
+        else:
+            tr = guesser = Transcription(system, library=library)
         guess_s, solve_s, iters, ok = [], [], [], []
         with counted_eval_warnings():
             for x0 in system.parameters("validation", n, 0):
                 for goal, guess in system.ocp.starts:
                     t0 = time.perf_counter()
-                    w0 = tr.guess(x0, goal, guess)
+                    w0 = guesser.guess(x0, goal, guess)
                     guess_s.append(time.perf_counter() - t0)
                     r = tr.solve(x0, goal, w0)
                     solve_s.append(r.time)

@@ -103,15 +103,16 @@ def compare_solvers(system, P):
     in turn on each problem (a change of the machine's load hits all alike); see (d) above."""
     from scipy.spatial import cKDTree
 
+    from optimal_control.errors import TrajmoeError
     from optimal_control.fatrop import FatropTranscription
     from optimal_control.ocp import Transcription, compile_library
 
-    if system.ocp.path_constraints is not None:
-        raise SystemExit(f"{system.name}: FATROP's transcription has no path constraints; "
-                         "benchmark a system without them")
     with tempfile.TemporaryDirectory() as tmp:  # a fresh compile, timed
         t0 = time.perf_counter()
-        fatrop_lib = compile_library(system, directory=tmp, solver="fatrop")
+        try:
+            fatrop_lib = compile_library(system, directory=tmp, solver="fatrop")
+        except TrajmoeError as exc:  # an OCP with path constraints
+            raise SystemExit(str(exc)) from None
         fatrop_build = time.perf_counter() - t0
         fatrop = FatropTranscription(system, library=fatrop_lib)
     solvers = {"IPOPT": Transcription(system, library=compile_library(system)),

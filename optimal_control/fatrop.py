@@ -5,9 +5,10 @@ free final time; OCPs without path constraints), laid out as FATROP needs
 it: the decision vector stage by stage (x_0, u_0, x_1, u_1, ..., x_N), tf carried as a state
 (tf_{k+1} = tf_k, its bounds on stage 0), each stage's gap constraint x_{k+1} - F(x_k, u_k)
 first and then that stage's other constraints. Solutions are mapped back to the paper's
-trajectory vector, so ``FatropTranscription`` answers ``solve_cold`` and ``polish`` with the
-same ``SolveResult`` as the IPOPT one. FATROP takes no multipliers: a polish starts from the
-primal guess alone, with a small barrier parameter and small pushes off the bounds.
+trajectory vector, so ``FatropTranscription`` answers ``solve`` and ``polish`` with the
+same ``SolveResult`` as the IPOPT one (cold initial guesses: ``Transcription.guess``).
+FATROP takes no multipliers: a polish starts from the primal guess alone, with a small barrier
+parameter and small pushes off the bounds.
 
 FATROP 1.1.8 can fail to return: a vehicle cold start (a validation state, the "backward"
 guess) did not return in 3 minutes, inside the solver after 73 iterations (its cap is 1,000).
@@ -104,7 +105,6 @@ class FatropTranscription:
         self.library = library
         self._cold = self.nlpsol("fatrop_cold", COLD)
         self._polish = self.nlpsol("fatrop_polish", POLISH)
-        self._ipopt = None
 
     def nlpsol(self, name: str, options: dict):
         """A FATROP solver of this NLP with FATROP ``options`` (on the compiled library when
@@ -137,16 +137,9 @@ class FatropTranscription:
         return self.system.pack(w[self.x_idx].reshape(self.N, self.nx),
                                 w[self.u_idx].reshape(self.N - 1, self.nu), w[self.tf_idx[0]])
 
-    def guess(self, x0, goal: int, guess: str) -> np.ndarray:
-        """The system's cold initial guess (paper layout), as the IPOPT transcription makes it."""
-        if self._ipopt is None:
-            from optimal_control.ocp import Transcription
-
-            self._ipopt = Transcription(self.system)
-        return self._ipopt.guess(x0, goal, guess)
-
     def solve(self, x0, goal: int, z0, *, solver=None) -> SolveResult:
-        """Solve from the trajectory vector ``z0`` (paper layout), clipped to the bounds."""
+        """Solve from the trajectory vector ``z0`` (paper layout), clipped to the bounds; from a
+        cold guess it may not return (see the module docstring)."""
         solver = solver or self._cold
         args = {"x0": np.clip(self.stagewise(z0), self.lbx, self.ubx), "lbx": self.lbx,
                 "ubx": self.ubx, "lbg": self.goal_lbg[goal], "ubg": self.goal_ubg[goal],
@@ -168,10 +161,6 @@ class FatropTranscription:
             converged=ok, cost=cost if ok else float("inf"),
             iterations=int(stats.get("iter_count", 0)), time=elapsed, z=z,
             lam_x=np.zeros(self.nw), lam_g=np.asarray(sol["lam_g"]).ravel())
-
-    def solve_cold(self, x0, goal: int, guess: str) -> SolveResult:
-        """A cold start (for benchmarks: it may not return, see the module docstring)."""
-        return self.solve(x0, goal, self.guess(x0, goal, guess))
 
     def polish(self, x0, goal: int, z0) -> SolveResult:
         """Solve from a primal guess near the optimum (``POLISH``: no multipliers)."""
