@@ -55,10 +55,13 @@ WARM_OPTIONS = {
 
 #: A polish from a guess near the optimum (a learned prediction, no multipliers): the warm start
 #: with zero multipliers, the barrier parameter and the pushes off the bounds small enough that
-#: an exact solution comes back in 1-3 iterations (2 typically).
+#: an exact solution comes back in 1-4 iterations, and the barrier adapted to the iterate (from
+#: the MoE's guesses of the quadrotor, whose path constraints the guesses cross: 10 iterations
+#: against 16 with the monotone barrier, and 3 more of 100 states reach the optimum).
 # the planner's solves run inside rollouts, thousands of them: a guess that meets a NaN or an
 # inf fails and its status says so, instead of one stderr line per failed evaluation
-POLISH_OPTIONS = {**WARM_OPTIONS, "ipopt.mu_init": 1e-9, "show_eval_warnings": False,
+POLISH_OPTIONS = {**WARM_OPTIONS, "ipopt.mu_init": 1e-9, "ipopt.mu_strategy": "adaptive",
+                  "show_eval_warnings": False,
                   **{f"ipopt.warm_start_{k}": 1e-9 for k in (
                       "bound_push", "bound_frac", "slack_bound_push", "slack_bound_frac",
                       "mult_bound_push")}}
@@ -83,13 +86,13 @@ class Transcription:
 
     Args:
         system: the System.
-        jit: compile the NLP functions with CasADi's JIT (gcc). Falls back to the interpreted
-            (SX virtual machine) functions when compiling fails; ``self.jit`` tells which.
+        library: the NLP compiled by ``compile_library``; without one (or when it does not
+            load) CasADi interprets the NLP. ``self.jit`` tells which.
         options: extra IPOPT/nlpsol options for both solvers (over the system's
             ``ocp.ipopt_options``).
     """
 
-    def __init__(self, system: System, *, jit: bool = False, library: str | None = None,
+    def __init__(self, system: System, *, library: str | None = None,
                  options: dict | None = None):
         import casadi as ca
 
@@ -100,32 +103,31 @@ class Transcription:
         self.nw = system.trajectory_dim
         f = system.dynamics_function()
 
-        w = ca.SX.sym("w", self.nw)
-        p = ca.SX.sym("p", 2 * nx)  # x0, target (free entries are ignored through the bounds)
+        # one interval (its RK4 substeps; the path constraints at each substep's start) is one
+        # SX function mapped over the knots: the generated code holds its derivatives once, not
+        # N - 1 times, so it compiles ~10x faster and its Hessian evaluates 2-4x faster
+        path_fn = system.path_function()
+        x, u, h = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("h")
+        x_end, path = x, []
+        for _ in range(o.substeps):
+            if path_fn is not None:
+                path.append(path_fn(x_end))
+            x_end = rk4(f, x_end, u, h)
+        interval = ca.Function("interval", [x, u, h], [x_end, ca.vertcat(*path)])
+
+        w = ca.MX.sym("w", self.nw)
+        p = ca.MX.sym("p", 2 * nx)  # x0, target (free entries are ignored through the bounds)
         X = ca.reshape(w[: N * nx], nx, N)
         U = ca.reshape(w[N * nx : N * nx + (N - 1) * nu], nu, N - 1)
         tf = w[-1]
         dt = tf / (N - 1)
-        h = dt / o.substeps
-        R = ca.diag(ca.DM(o.control_weights))
-
-        g = [X[:, 0] - p[:nx]]
-        J = o.time_weight * tf
-        path_fn = system.path_function()
-        path = []
-        for k in range(N - 1):
-            x, u = X[:, k], U[:, k]
-            for _ in range(o.substeps):
-                if path_fn is not None:
-                    path.append(path_fn(x))
-                x = rk4(f, x, u, h)
-            g.append(x - X[:, k + 1])
-            J = J + dt * ca.mtimes([u.T, R, u])
-        g.append(X[:, N - 1] - p[nx:])
+        X_end, H = interval.map(N - 1)(X[:, : N - 1], U, dt / o.substeps)
+        J = o.time_weight * tf + dt * ca.dot(ca.DM(o.control_weights), ca.sum2(U**2))
+        g = [X[:, 0] - p[:nx], ca.vec(X_end - X[:, 1:]), X[:, N - 1] - p[nx:]]
         if path_fn is not None:
-            path.append(path_fn(X[:, N - 1]))
+            g += [ca.vec(H), path_fn(X[:, N - 1])]
         n_eq = (N + 1) * nx
-        g = ca.vertcat(*g, *path)
+        g = ca.vertcat(*g)
         self.ng = g.shape[0]
         nlp = {"x": w, "p": p, "f": J, "g": g}
 
@@ -148,31 +150,28 @@ class Transcription:
             self.goal_ubg.append(ub)
 
         extra = {**system.ocp.ipopt_options, **(options or {})}
-        self.jit = False
-        self.library = None
         self.nlp = nlp
         self._extra = extra
         self._polish = None
         self._rollout = None
-        if library is not None:
-            try:
-                self._cold = ca.nlpsol("cold", "ipopt", library, {**COLD_OPTIONS, **extra})
-                self._warm = ca.nlpsol("warm", "ipopt", library, {**WARM_OPTIONS, **extra})
-                self.library = library
-                self.jit = True
-            except Exception:
-                self.jit = False
-        elif jit:
-            try:
-                jit_opts = _jit_options()
-                self._cold = ca.nlpsol("cold", "ipopt", nlp, {**COLD_OPTIONS, **jit_opts, **extra})
-                self._warm = ca.nlpsol("warm", "ipopt", nlp, {**WARM_OPTIONS, **jit_opts, **extra})
-                self.jit = True
-            except Exception:  # no compiler, or it failed: the interpreted functions still work
-                self.jit = False
-        if not self.jit:
-            self._cold = ca.nlpsol("cold", "ipopt", nlp, {**COLD_OPTIONS, **extra})
-            self._warm = ca.nlpsol("warm", "ipopt", nlp, {**WARM_OPTIONS, **extra})
+        self.library = library
+        try:
+            self._cold = self.nlpsol("cold", COLD_OPTIONS)
+        except Exception:  # a library that does not load: the interpreted functions still work
+            self.library = None
+            self._cold = self.nlpsol("cold", COLD_OPTIONS)
+        self._warm = self.nlpsol("warm", WARM_OPTIONS)
+        self.jit = self.library is not None
+
+    def nlpsol(self, name: str, options: dict):
+        """An IPOPT solver of this NLP with ``options`` (the system's over them): the compiled
+        library's functions, else the graph expanded for CasADi's SX virtual machine (which
+        interprets it ~2x faster than the mapped graph)."""
+        import casadi as ca
+
+        if self.library is not None:
+            return ca.nlpsol(name, "ipopt", self.library, {**options, **self._extra})
+        return ca.nlpsol(name, "ipopt", self.nlp, {**options, "expand": True, **self._extra})
 
     # -----------------------------------------------------------------------------------------
     def guess(self, x0, goal: int, guess: str) -> np.ndarray:
@@ -226,11 +225,8 @@ class Transcription:
     def polish(self, x0, goal: int, w0) -> SolveResult:
         """Solve from a primal guess near the optimum (a learned prediction), clipped to the
         bounds: IPOPT warm started with zero multipliers (``POLISH_OPTIONS``)."""
-        import casadi as ca
-
         if self._polish is None:
-            source = self.library if self.library is not None else self.nlp
-            self._polish = ca.nlpsol("polish", "ipopt", source, {**POLISH_OPTIONS, **self._extra})
+            self._polish = self.nlpsol("polish", POLISH_OPTIONS)
         w0 = np.clip(np.asarray(w0, float), self.lbx, self.ubx)
         return self.solve(x0, goal, w0, np.zeros(self.nw), np.zeros(self.ng),
                           solver=self._polish)
@@ -267,15 +263,15 @@ def compile_library(system: System, directory: str | None = None, flags=("-O1",)
     if solver == "fatrop":
         from optimal_control.fatrop import FatropTranscription
 
-        tr = FatropTranscription(system)
-    else:
-        tr = Transcription(system)
+        nlp = FatropTranscription(system)._cold
+    else:  # the mapped graph as it is (the interpreted solver expands it)
+        nlp = ca.nlpsol("cold", "ipopt", Transcription(system).nlp, COLD_OPTIONS)
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         src = os.path.join(tmp, "nlp.c")
         cwd = os.getcwd()
         try:
             os.chdir(tmp)
-            tr._cold.generate_dependencies("nlp.c")
+            nlp.generate_dependencies("nlp.c")
         finally:
             os.chdir(cwd)
         code = open(src, "rb").read()
@@ -298,18 +294,25 @@ def compile_library(system: System, directory: str | None = None, flags=("-O1",)
 
 
 _UNIT = re.compile(r"^/\* \w+:\(.*\*/$", re.MULTILINE)
+_DEFINES = re.compile(r"^static int (casadi_f\d+)\(", re.MULTILINE)
+_CALLS = re.compile(r"\b(casadi_f\d+)\(")
 
 
 def split_units(code: str, parts: int) -> list[str]:
     """CasADi's generated C as up to ``parts`` self-contained translation units of about equal
     size: the shared preamble (macros, sparsity patterns, helpers) and closing lines in each,
-    the functions (one ``/* name:(...) */`` unit each: a static body and its exported wrappers,
-    which call no other unit) dealt out largest first. One unit when the layout is not that."""
+    the functions (one ``/* name:(...) */`` unit each: a static body and its exported wrappers)
+    dealt out largest first. One unit when the layout is not that, or when a unit calls another
+    unit's function."""
     starts = [m.start() for m in _UNIT.finditer(code)]
     end = code.rfind("#ifdef __cplusplus")
     if len(starts) < 2 or parts < 2 or end < starts[-1]:
         return [code]
     units = [code[a:b] for a, b in zip(starts, starts[1:] + [end], strict=True)]
+    defined = [set(_DEFINES.findall(unit)) for unit in units]
+    if any((set(_CALLS.findall(unit)) - own) & set().union(*defined)
+           for unit, own in zip(units, defined, strict=True)):
+        return [code]  # a unit calls another's function (a mapped NLP): not separable
     bins: list[list[str]] = [[] for _ in range(min(parts, len(units)))]
     for unit in sorted(units, key=len, reverse=True):
         min(bins, key=lambda b: sum(map(len, b))).append(unit)
@@ -343,18 +346,6 @@ def _compile_in_parts(code: str, tmp: str, flags, out: str) -> bool:
             p.kill()
         return False
     return True
-
-
-def _jit_options() -> dict:
-    tmp = os.environ.get("TRAJMOE_JIT_DIR") or tempfile.gettempdir()
-    return {
-        "jit": True,
-        "compiler": "shell",
-        "jit_temp_suffix": True,
-        "jit_cleanup": True,
-        "jit_options": {"compiler": "gcc", "flags": ["-O1"], "verbose": False,
-                        "directory": tmp},
-    }
 
 
 def cost_of(system: System, z) -> float:

@@ -87,25 +87,29 @@ def test_codegen_library_matches_interpreted(pendulum):
 
 
 def test_codegen_in_parts_equals_whole(pendulum, tmp_path, monkeypatch):
-    """The NLP compiled as one gcc per core (translation units linked together) solves bit for
-    bit as the file compiled whole."""
+    """FATROP's stage-wise NLP compiled as one gcc per core (translation units linked together)
+    solves bit for bit as the file compiled whole; IPOPT's mapped NLP, whose units call one
+    another, is compiled whole."""
     import os
 
     from optimal_control import ocp as ocp_mod
+    from optimal_control.fatrop import FatropTranscription
 
     used = []
     real = ocp_mod._compile_in_parts
     monkeypatch.setattr(ocp_mod, "_compile_in_parts",
                         lambda *a: used.append(real(*a)) or used[-1])
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
-    whole = compile_library(pendulum, str(tmp_path / "whole"))
+    whole = compile_library(pendulum, str(tmp_path / "whole"), solver="fatrop")
     monkeypatch.setattr(os, "cpu_count", lambda: 3)
-    parts = compile_library(pendulum, str(tmp_path / "parts"))
+    parts = compile_library(pendulum, str(tmp_path / "parts"), solver="fatrop")
     if whole is None:
         pytest.skip("no C compiler")
-    assert used == [False, True]
+    mapped = compile_library(pendulum, str(tmp_path / "mapped"))
+    assert used == [False, True, False] and mapped is not None
     x0 = np.array([1.0, -0.5])
-    ra, rb = (Transcription(pendulum, library=lib).solve_cold(x0, 1, "default")
+    guess = Transcription(pendulum).guess(x0, 1, "default")
+    ra, rb = (FatropTranscription(pendulum, library=lib).solve(x0, 1, guess)
               for lib in (whole, parts))
     assert ra.iterations == rb.iterations
     np.testing.assert_array_equal(ra.z, rb.z)
