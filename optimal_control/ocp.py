@@ -2,9 +2,10 @@
 
 The decision vector is exactly the paper's trajectory vector: all knot states (knot by knot), the
 N - 1 controls, then tf. The NLP is built ONCE (per worker) with the initial state and the goal
-target as NLP parameters; one IPOPT solver is made for cold starts and one for warm starts
-(primal + bound and constraint multipliers, ``warm_start_init_point``, small ``mu_init`` and bound
-pushes). Neither solver object is picklable: build a ``Transcription`` inside each worker.
+target as NLP parameters, one interval's SX function mapped over the knots; one IPOPT solver is
+made for cold starts and one for warm starts (primal + bound and constraint multipliers,
+``warm_start_init_point``, small ``mu_init`` and bound pushes). Neither solver object is
+picklable: build a ``Transcription`` inside each worker.
 
     min  time_weight * tf + sum_k dt * u_k' R u_k,      dt = tf / (N - 1)
     s.t. x_0 = x0,  x_{k+1} = RK4^substeps(x_k, u_k, dt),  x_N[i] = target[i] (target[i] not None)
@@ -105,7 +106,7 @@ class Transcription:
 
         # one interval (its RK4 substeps; the path constraints at each substep's start) is one
         # SX function mapped over the knots: the generated code holds its derivatives once, not
-        # N - 1 times, so it compiles ~10x faster and its Hessian evaluates 2-4x faster
+        # N - 1 times: it compiles in seconds, and its Hessian evaluates several times faster
         path_fn = system.path_function()
         x, u, h = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("h")
         x_end, path = x, []
@@ -245,8 +246,8 @@ def compile_library(system: System, directory: str | None = None, flags=("-O1",)
     (``optimal_control.fatrop.FatropTranscription``, stage by stage).
 
     Returns the library path, or None when no working compiler is available (callers then
-    fall back to CasADi's interpreted functions, which are ~1.5-2x slower). ``on_compile()`` is
-    called before gcc runs (not when the library is cached).
+    fall back to CasADi's interpreted functions, up to ~3x slower: docs/datasets.md).
+    ``on_compile()`` is called before gcc runs (not when the library is cached).
     """
     import hashlib
     import shutil
