@@ -82,6 +82,39 @@ class SolveResult:
     lam_g: np.ndarray
 
 
+def build_nlp(system: System) -> dict:
+    """The OCP's NLP as CasADi's ``{"x", "p", "f", "g"}``: ``x`` the trajectory vector, ``p``
+    (x0, target), ``g`` the initial, gap and terminal constraints, then the path constraints."""
+    import casadi as ca
+
+    o = system.ocp
+    nx, nu, N = system.nx, system.nu, o.n_knots
+    f, path_fn = system.dynamics_function(), system.path_function()
+    # one interval (its RK4 substeps; the path constraints at each substep's start) is one SX
+    # function mapped over the knots: the generated code holds its derivatives once, not N - 1
+    # times, so it compiles in seconds and its Hessian evaluates several times faster
+    x, u, h = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("h")
+    x_end, path = x, []
+    for _ in range(o.substeps):
+        if path_fn is not None:
+            path.append(path_fn(x_end))
+        x_end = rk4(f, x_end, u, h)
+    interval = ca.Function("interval", [x, u, h], [x_end, ca.vertcat(*path)])
+
+    w = ca.MX.sym("w", system.trajectory_dim)
+    p = ca.MX.sym("p", 2 * nx)  # x0, target (free entries are ignored through the bounds)
+    X = ca.reshape(w[: N * nx], nx, N)
+    U = ca.reshape(w[N * nx : N * nx + (N - 1) * nu], nu, N - 1)
+    tf = w[-1]
+    dt = tf / (N - 1)
+    X_end, H = interval.map(N - 1)(X[:, : N - 1], U, dt / o.substeps)
+    J = o.time_weight * tf + dt * ca.dot(ca.DM(o.control_weights), ca.sum2(U**2))
+    g = [X[:, 0] - p[:nx], ca.vec(X_end - X[:, 1:]), X[:, N - 1] - p[nx:]]
+    if path_fn is not None:
+        g += [ca.vec(H), path_fn(X[:, N - 1])]
+    return {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
+
+
 class Transcription:
     """The NLP of ``system``'s OCP, built once, solved for any (x0, goal, initial guess).
 
@@ -95,42 +128,14 @@ class Transcription:
 
     def __init__(self, system: System, *, library: str | None = None,
                  options: dict | None = None):
-        import casadi as ca
-
         self.system = system
         o = system.ocp
         nx, nu, N = system.nx, system.nu, o.n_knots
         self.nx, self.nu, self.N = nx, nu, N
         self.nw = system.trajectory_dim
-        f = system.dynamics_function()
-
-        # one interval (its RK4 substeps; the path constraints at each substep's start) is one
-        # SX function mapped over the knots: the generated code holds its derivatives once, not
-        # N - 1 times: it compiles in seconds, and its Hessian evaluates several times faster
-        path_fn = system.path_function()
-        x, u, h = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("h")
-        x_end, path = x, []
-        for _ in range(o.substeps):
-            if path_fn is not None:
-                path.append(path_fn(x_end))
-            x_end = rk4(f, x_end, u, h)
-        interval = ca.Function("interval", [x, u, h], [x_end, ca.vertcat(*path)])
-
-        w = ca.MX.sym("w", self.nw)
-        p = ca.MX.sym("p", 2 * nx)  # x0, target (free entries are ignored through the bounds)
-        X = ca.reshape(w[: N * nx], nx, N)
-        U = ca.reshape(w[N * nx : N * nx + (N - 1) * nu], nu, N - 1)
-        tf = w[-1]
-        dt = tf / (N - 1)
-        X_end, H = interval.map(N - 1)(X[:, : N - 1], U, dt / o.substeps)
-        J = o.time_weight * tf + dt * ca.dot(ca.DM(o.control_weights), ca.sum2(U**2))
-        g = [X[:, 0] - p[:nx], ca.vec(X_end - X[:, 1:]), X[:, N - 1] - p[nx:]]
-        if path_fn is not None:
-            g += [ca.vec(H), path_fn(X[:, N - 1])]
+        nlp = build_nlp(system)
         n_eq = (N + 1) * nx
-        g = ca.vertcat(*g)
-        self.ng = g.shape[0]
-        nlp = {"x": w, "p": p, "f": J, "g": g}
+        self.ng = nlp["g"].shape[0]
 
         u_lo, u_hi = o.plan_bounds()  # the control margin is left to the feedback
         lbx = np.concatenate([np.tile(o.x_lower, N), np.tile(u_lo, N - 1), [o.tf_bounds[0]]])
@@ -266,7 +271,7 @@ def compile_library(system: System, directory: str | None = None, flags=("-O1",)
 
         nlp = FatropTranscription(system)._cold
     else:  # the mapped graph as it is (the interpreted solver expands it)
-        nlp = ca.nlpsol("cold", "ipopt", Transcription(system).nlp, COLD_OPTIONS)
+        nlp = ca.nlpsol("cold", "ipopt", build_nlp(system), COLD_OPTIONS)
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         src = os.path.join(tmp, "nlp.c")
         cwd = os.getcwd()
