@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 from optimal_control.errors import TrajmoeError
-from optimal_control.ocp import SolveResult
+from optimal_control.ocp import SolveResult, goal_terminal
 from optimal_control.system import System, rk4
 
 #: FATROP's settings for cold starts (IPOPT's tolerance and iteration cap).
@@ -85,12 +85,10 @@ class FatropTranscription:
         self.ng = len(equality)
         self.goal_targets, self.goal_lbg, self.goal_ubg = [], [], []
         for goal in o.goals:
-            free = np.array([v is None for v in goal.target])
+            target, lower, upper = goal_terminal(goal)
             lo, hi = np.zeros(self.ng), np.zeros(self.ng)
-            lo[-nx:] = np.where(free, -np.inf, 0.0)
-            hi[-nx:] = np.where(free, np.inf, 0.0)
-            self.goal_targets.append(np.array([0.0 if v is None else float(v)
-                                               for v in goal.target]))
+            lo[-nx:], hi[-nx:] = lower, upper
+            self.goal_targets.append(target)
             self.goal_lbg.append(lo)
             self.goal_ubg.append(hi)
 

@@ -82,6 +82,14 @@ class SolveResult:
     lam_g: np.ndarray
 
 
+def goal_terminal(goal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A goal's NLP parameter target (0 where free) and the bounds of x_N - target (free
+    entries unbounded)."""
+    free = np.array([v is None for v in goal.target])
+    target = np.array([0.0 if v is None else float(v) for v in goal.target])
+    return target, np.where(free, -np.inf, 0.0), np.where(free, np.inf, 0.0)
+
+
 def build_nlp(system: System) -> dict:
     """The OCP's NLP as CasADi's ``{"x", "p", "f", "g"}``: ``x`` the trajectory vector, ``p``
     (x0, target), ``g`` the initial, gap and terminal constraints, then the path constraints."""
@@ -144,12 +152,10 @@ class Transcription:
         # per goal: parameter target (0 where free) and terminal constraint bounds
         self.goal_targets, self.goal_lbg, self.goal_ubg = [], [], []
         for goal in o.goals:
-            t = np.array([0.0 if v is None else float(v) for v in goal.target])
-            free = np.array([v is None for v in goal.target])
+            t, lower, upper = goal_terminal(goal)
             lb = np.zeros(self.ng)
             ub = np.zeros(self.ng)
-            lb[n_eq - nx:n_eq] = np.where(free, -np.inf, 0.0)
-            ub[n_eq - nx:n_eq] = np.where(free, np.inf, 0.0)
+            lb[n_eq - nx:n_eq], ub[n_eq - nx:n_eq] = lower, upper
             ub[n_eq:] = np.inf  # the path constraints h >= 0
             self.goal_targets.append(t)
             self.goal_lbg.append(lb)
