@@ -44,14 +44,14 @@ class Planned:
             return tracker
         return tracker.replace(replanner=self.planner, replan_every=self.replan_every)
 
-    def plan(self, states: np.ndarray, progress: Callable | None = None):
-        """``(Z (n, m), seconds (n,))``: the plans of ``states`` (NaN where none converged)
-        and the wall time of each."""
+    def plan(self, states: np.ndarray, progress: Callable | None = None, workers: int = 1):
+        """``(Z (n, m), seconds (n,))``: the plans of ``states`` (NaN where none converged,
+        polished on ``workers`` processes) and the wall time of each."""
         if self.plans is not None:
             if progress is not None:
                 progress(len(states))
             return np.asarray(self.plans, dtype=float), np.zeros(len(states))
-        plans = self.planner.plan_batch(states, progress=progress)
+        plans = self.planner.plan_batch(states, workers=workers, progress=progress)
         return (np.array([p.z for p in plans], dtype=float),
                 np.array([p.seconds for p in plans], dtype=float))
 
@@ -125,7 +125,7 @@ def evaluate(source, states: np.ndarray, tracker, *, exact: np.ndarray | None = 
 
     def run():
         if planned:
-            Zp, seconds = source.plan(states, progress=planning_progress)
+            Zp, seconds = source.plan(states, progress=planning_progress, workers=workers)
             res = tracker.rollout_batch(states, Zp, workers=workers, progress=progress)
             # the initial plan's time, then the re-solves'
             res.plan_seconds = seconds + (0.0 if res.plan_seconds is None else res.plan_seconds)

@@ -102,7 +102,7 @@ class FatropTranscription:
         self.equality = equality
         self.library = library
         self._cold = self.nlpsol("fatrop_cold", COLD)
-        self._polish = self.nlpsol("fatrop_polish", POLISH)
+        self._polish = {POLISH["max_iter"]: self.nlpsol("fatrop_polish", POLISH)}
 
     def nlpsol(self, name: str, options: dict):
         """A FATROP solver of this NLP with FATROP ``options`` (on the compiled library when
@@ -160,6 +160,10 @@ class FatropTranscription:
             iterations=int(stats.get("iter_count", 0)), time=elapsed, z=z,
             lam_x=np.zeros(self.nw), lam_g=np.asarray(sol["lam_g"]).ravel())
 
-    def polish(self, x0, goal: int, z0) -> SolveResult:
-        """Solve from a primal guess near the optimum (``POLISH``: no multipliers)."""
-        return self.solve(x0, goal, z0, solver=self._polish)
+    def polish(self, x0, goal: int, z0, max_iter: int | None = None) -> SolveResult:
+        """Solve from a primal guess near the optimum (``POLISH``: no multipliers), stopped
+        after ``max_iter`` iterations (None: ``POLISH``'s cap)."""
+        cap = POLISH["max_iter"] if max_iter is None else int(max_iter)
+        if cap not in self._polish:
+            self._polish[cap] = self.nlpsol("fatrop_polish", {**POLISH, "max_iter": cap})
+        return self.solve(x0, goal, z0, solver=self._polish[cap])

@@ -164,7 +164,7 @@ class Transcription:
         extra = {**system.ocp.ipopt_options, **(options or {})}
         self.nlp = nlp
         self._extra = extra
-        self._polish = None
+        self._polish = {}  # polish solvers by iteration cap
         self._rollout = None
         self.library = library
         try:
@@ -234,14 +234,16 @@ class Transcription:
     def solve_cold(self, x0, goal: int, guess: str) -> SolveResult:
         return self.solve(x0, goal, self.guess(x0, goal, guess))
 
-    def polish(self, x0, goal: int, w0) -> SolveResult:
+    def polish(self, x0, goal: int, w0, max_iter: int | None = None) -> SolveResult:
         """Solve from a primal guess near the optimum (a learned prediction), clipped to the
-        bounds: IPOPT warm started with zero multipliers (``POLISH_OPTIONS``)."""
-        if self._polish is None:
-            self._polish = self.nlpsol("polish", POLISH_OPTIONS)
+        bounds: IPOPT warm started with zero multipliers (``POLISH_OPTIONS``), stopped after
+        ``max_iter`` iterations (None: the polish's cap, 300)."""
+        cap = POLISH_OPTIONS["ipopt.max_iter"] if max_iter is None else int(max_iter)
+        if cap not in self._polish:
+            self._polish[cap] = self.nlpsol("polish", {**POLISH_OPTIONS, "ipopt.max_iter": cap})
         w0 = np.clip(np.asarray(w0, float), self.lbx, self.ubx)
         return self.solve(x0, goal, w0, np.zeros(self.nw), np.zeros(self.ng),
-                          solver=self._polish)
+                          solver=self._polish[cap])
 
 
 def cache_dir() -> str:

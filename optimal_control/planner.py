@@ -7,7 +7,8 @@ knot is nearest to) and returns the best converged solution. When none converges
 cold starts run (every goal, every guess), and the plan says so. The model is duck-typed
 (``predict``, optionally ``predict_top``), so this module imports no learning code.
 ``Planner(system, None)`` has no model: it plans by cold starts alone, and as a tracker's
-replanner it re-solves from the rest of the plan alone (the oracle's replanning). IPOPT or
+replanner it re-solves from the rest of the plan alone (the oracle's replanning); with a model,
+a re-solve also polishes its guesses, each for at most ``replan_iterations``. IPOPT or
 FATROP (``solver="fatrop"``: ``optimal_control.fatrop``, for OCPs without path constraints)
 polishes; the cold starts are IPOPT's. ``plan_batch(states, workers=n)`` polishes on ``n``
 processes, each building the system's NLP once; the model is queried once, in the caller.
@@ -64,11 +65,15 @@ class Planner:
         codegen: solve with the system's NLP compiled by gcc (cached per machine; falls back
             to CasADi's interpreted functions without a compiler).
         cold_fallback: run the system's cold starts when no guess converges.
+        replan_iterations: in a re-solve (``replan``), the solver iterations the model's
+            guesses get (the rest of the plan keeps the polish's cap): away from the training
+            states a guess can take hundreds of iterations and rarely beats the rest of the
+            plan, and a re-solve later than its replanning period is of no use online.
     """
 
     def __init__(self, system: System, model, *, candidates: int = 1,
                  min_probability: float = 0.0, solver: str = "ipopt", codegen: bool = True,
-                 cold_fallback: bool = True):
+                 cold_fallback: bool = True, replan_iterations: int = 50):
         from optimal_control.ocp import SOLVERS, Transcription, compile_library
 
         if model is not None:
@@ -81,6 +86,10 @@ class Planner:
             raise TrajmoeError(f"min_probability must be in [0, 1], got {min_probability!r}")
         if solver not in SOLVERS:
             raise TrajmoeError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+        if not (isinstance(replan_iterations, int | np.integer) and replan_iterations >= 1):
+            raise TrajmoeError(f"replan_iterations must be a whole number >= 1, got "
+                               f"{replan_iterations!r}")
+        self.replan_iterations = int(replan_iterations)
         self.system, self.model, self.candidates = system, model, int(candidates)
         self.min_probability = float(min_probability)
         self.solver, self.codegen, self.cold_fallback = solver, bool(codegen), bool(cold_fallback)
@@ -130,12 +139,14 @@ class Planner:
 
     def plan_batch(self, states, *, workers: int = 1, progress=None) -> list[Plan]:
         """The plans of ``states`` (n, nx), the model's guesses in one batch; ``workers``
-        processes polish them (1: one after another, here); ``progress(k)``: k plans done."""
+        processes polish them (1, or a system that worker processes cannot rebuild by its
+        registered name: one after another, here); ``progress(k)``: k plans done."""
         states = self.check_states(states)
         if not (isinstance(workers, int | np.integer) and workers >= 1):
             raise TrajmoeError(f"workers must be a whole number >= 1, got {workers!r}")
         experts, Z = self.guesses(states)
-        if workers == 1 or len(states) == 1:
+        spec = self._worker_spec() if workers > 1 and len(states) > 1 else None
+        if spec is None:
             out = []
             for i, x0 in enumerate(states):
                 out.append(self._polish(x0, experts[i], Z[i], time.perf_counter()))
@@ -144,7 +155,6 @@ class Planner:
             return out
         from optimal_control.backends import LocalBackend
 
-        spec = self._worker_spec()
         chunks = np.array_split(np.arange(len(states)), min(len(states), 4 * workers))
         tasks = ((spec, idx, states[idx], experts[idx], Z[idx]) for idx in chunks)
         out, done = [None] * len(states), 0
@@ -157,27 +167,25 @@ class Planner:
                     progress(done)
         return out
 
-    def _worker_spec(self) -> tuple:
+    def _worker_spec(self) -> tuple | None:
         """What a worker process rebuilds this planner's solver from: the system's spec (its
-        name, checked to rebuild the same system) and the solver's settings."""
+        name, checked to rebuild the same system) and the solver's settings; None when the
+        system is not registered as it is."""
         from optimal_control.registry import get_system
 
         try:
-            same = get_system(self.system.name).settings_hash() == self.system.settings_hash()
+            if get_system(self.system.name).settings_hash() != self.system.settings_hash():
+                return None
         except TrajmoeError:
-            same = False
-        if not same:
-            raise TrajmoeError(f"{self.system.name}: worker processes rebuild a system by its "
-                               "registered name, and this one is not registered as it is; "
-                               "plan with workers=1")
+            return None
         return (self.system.name, self.system.settings_hash(), self.solver, self.codegen,
                 self.cold_fallback)
 
     def replan(self, states, warm) -> list[Plan]:
         """Re-solves from ``states`` (n, nx) of rollouts under way: each from ``warm`` (n, m),
         the rest of the plan it follows (candidate 0), and from the model's guesses (candidates
-        1 … k); no cold starts (a rollout whose re-solve fails keeps its plan). The replanner
-        of a ``tracking.Tracker``."""
+        1 … k, at most ``replan_iterations`` solver iterations each); no cold starts (a rollout
+        whose re-solve fails keeps its plan). The replanner of a ``tracking.Tracker``."""
         t0 = time.perf_counter()
         states = self.check_states(states)
         warm = np.asarray(warm, dtype=float).reshape(len(states), -1)
@@ -185,7 +193,8 @@ class Planner:
         experts = np.concatenate([np.full((len(states), 1), -1), experts], axis=1)
         Z = np.concatenate([warm[:, None], Z], axis=1)
         share = (time.perf_counter() - t0) / len(states)  # the model's batch, per state
-        return [self._polish(x0, experts[i], Z[i], time.perf_counter() - share, cold=False)
+        return [self._polish(x0, experts[i], Z[i], time.perf_counter() - share, cold=False,
+                             guess_iterations=self.replan_iterations)
                 for i, x0 in enumerate(states)]
 
     def settings(self) -> dict:
@@ -196,7 +205,8 @@ class Planner:
         return {"model": "none" if self.model is None else type(self.model).__name__,
                 "model_metadata": {k: meta[k] for k in sorted(meta) if k not in drop},
                 "candidates": self.candidates, "min_probability": self.min_probability,
-                "cold_fallback": self.cold_fallback, "solver": self.solver}
+                "cold_fallback": self.cold_fallback, "solver": self.solver,
+                "replan_iterations": self.replan_iterations}
 
     # -----------------------------------------------------------------------------------------
     def check_states(self, states) -> np.ndarray:
@@ -209,13 +219,17 @@ class Planner:
             raise TrajmoeError("states must be finite")
         return X
 
-    def _polish(self, x0, experts, Z, t0: float, cold: bool = True) -> Plan:
+    def _polish(self, x0, experts, Z, t0: float, cold: bool = True,
+                guess_iterations: int | None = None) -> Plan:
+        """The best converged polish of the guesses ``Z`` (k, m) from ``x0``; with
+        ``guess_iterations``, ``Z[0]`` is the rest of a plan and the others (the model's) get
+        that many iterations."""
         tr, best, total = self.transcription, None, 0
         for rank, z in enumerate(Z):
             if not np.isfinite(z).all():
                 continue
             goal = int(nearest_goal_labels(self.system, z[None])[0])
-            r = tr.polish(x0, goal, z)
+            r = tr.polish(x0, goal, z, max_iter=guess_iterations if rank > 0 else None)
             total += r.iterations
             if r.converged and (best is None or r.cost < best[0].cost):
                 best = (r, goal, rank, int(experts[rank]))

@@ -106,6 +106,21 @@ def test_a_batch_on_two_worker_processes_plans_as_one_does(pendulum):
         planner.plan_batch(states, workers=0)
 
 
+def test_a_re_solve_gives_the_models_guesses_at_most_replan_iterations(pendulum):
+    system, x0, sols = pendulum
+    far = Transcription(system).solve_cold(np.array([-2.5, 1.5]), 1, system.ocp.guesses[0])
+    model = Guesses(system, [far.z], order=[0])  # a guess made for another state
+    warm = sols[0].z
+    full = Planner(system, model, codegen=False, replan_iterations=300).replan(x0[None], warm)
+    capped = Planner(system, model, codegen=False, replan_iterations=2).replan(x0[None], warm)
+    assert full[0].total_iterations > capped[0].total_iterations
+    # the rest of the plan keeps the polish's cap: it wins, as it does uncapped
+    assert capped[0].candidate == 0 and capped[0].iterations == full[0].iterations
+    assert capped[0].total_iterations <= capped[0].iterations + 2
+    with pytest.raises(TrajmoeError, match="replan_iterations must be a whole number >= 1"):
+        Planner(system, model, codegen=False, replan_iterations=0)
+
+
 def test_no_converged_guess_falls_back_to_the_cold_starts(pendulum):
     system, x0, sols = pendulum
     model = Guesses(system, [np.full(system.trajectory_dim, np.nan)], order=[0])
