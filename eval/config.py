@@ -19,8 +19,8 @@ Layout (every table optional except ``system`` and ``[[models]]``)::
     [[models]]  id, model ("snn" | "moe"), paper = {...}, labels (custom MoE: a labeling of the
                 system), k (MoE: experts), and any parameter of the estimator (``get_params()``)
     [[planners]] id, model (a [[models]] row, or "oracle"), candidates, min_probability,
-                replan_every, solver: the row's guesses polished by the solver, tracked (and
-                re-solved in MuJoCo)
+                replan_every, solver, replan_iterations: the row's guesses polished by the
+                solver, tracked (and re-solved in MuJoCo)
 
 An unknown key anywhere is a TrajmoeError naming the key, the file and the nearest valid key.
 Every key with its default and meaning: docs/configs.md (``eval.config_reference`` writes it).
@@ -231,6 +231,8 @@ class PlannerSpec:
             plan of the initial state is tracked to the end.
         solver: The polish's NLP solver, "ipopt" or "fatrop" (an OCP without path
             constraints); the cold starts are IPOPT's.
+        replan_iterations: In a re-solve, the solver iterations each of the model's guesses
+            gets (the rest of the plan keeps the polish's 300).
     """
 
     id: str
@@ -239,6 +241,7 @@ class PlannerSpec:
     min_probability: float = 0.0
     replan_every: float | None = None
     solver: str = "ipopt"
+    replan_iterations: int = 50
 
 
 @dataclass(frozen=True)
@@ -460,6 +463,10 @@ def _planners_section(raw: dict, source: str, model_ids: set[str]) -> tuple[Plan
         if spec.solver not in SOLVERS:
             raise TrajmoeError(f"{where} ({pid!r}): solver must be one of "
                                f"{', '.join(SOLVERS)}, got {spec.solver!r}")
+        cap = spec.replan_iterations
+        if not isinstance(cap, int) or isinstance(cap, bool) or cap < 1:
+            raise TrajmoeError(f"{where} ({pid!r}): replan_iterations must be an integer >= 1, "
+                               f"got {cap!r}")
         out.append(spec)
     return tuple(out)
 

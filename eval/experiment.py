@@ -297,8 +297,8 @@ def planned_source(spec, system: System, models: dict, exact: np.ndarray) -> Pla
         return Planned(Planner(system, None, solver=spec.solver), spec.replan_every,
                        plans=exact)
     return Planned(Planner(system, models[spec.model], candidates=spec.candidates,
-                           min_probability=spec.min_probability, solver=spec.solver),
-                   spec.replan_every)
+                           min_probability=spec.min_probability, solver=spec.solver,
+                           replan_iterations=spec.replan_iterations), spec.replan_every)
 
 
 def planner_key(spec, models: dict) -> dict:

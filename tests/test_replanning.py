@@ -131,6 +131,8 @@ def _config(tmp_path, text=TINY):
     ('replan_every = 0.5', 'replan_every = inf', "replan_every must be a positive"),
     ('replan_every = 0.5', 'candidates = 0', "candidates must be an integer >= 1"),
     ('solver = "fatrop"', 'solver = "snopt"', "solver must be one of ipopt, fatrop"),
+    ('replan_every = 0.5', 'replan_every = 0.5\nreplan_iterations = 0',
+     "replan_iterations must be an integer >= 1"),
     ('replan_every = 0.5', 'replan_evry = 0.5', "did you mean 'replan_every'"),
     ('models = ["snn-replan",', 'models = ["snn-other",', "no [[models]] row 'snn-other'"),
 ])
