@@ -12,9 +12,9 @@ compiled NLP (IPOPT unless the row names FATROP) and keeps its best converged so
   states (standardised; scikit-learn) as warm starts;
 - SNN and MoE top-1, MoE top-k (k = its experts), and top-k without the candidates the gate
   gives less than ``--min-probability``: ``Planner`` (the model's guesses polished);
-- the MoE rows with FATROP polishing (``Planner(..., solver="fatrop")``), on systems without
-  path constraints (FATROP's transcription has none); no FATROP multi-start, as one of its cold
-  starts on the vehicle does not return (``optimal_control.fatrop``).
+- the MoE rows with FATROP polishing (``Planner(..., solver="fatrop")``); no FATROP
+  multi-start, as one of its cold starts on the vehicle does not return
+  (``optimal_control.fatrop``).
 
 Per method: the states within 0.1 % of the reference cost, the median and p95 latency per state
 (model query or neighbour search included; each method warmed up on the first state, untimed),
@@ -93,13 +93,11 @@ def main(argv=None) -> int:
                 f"{args.moe} top-{k_top}": Planner(system, moe, candidates=k_top),
                 f"{args.moe} top-{k_top}, p >= {args.min_probability:g}": Planner(
                     system, moe, candidates=k_top, min_probability=args.min_probability)})
-    fatrop = system.ocp.path_constraints is None
-    if fatrop:
-        planners.update({
-            f"{args.moe} top-1 (FATROP)": Planner(system, moe, solver="fatrop"),
-            f"{args.moe} top-{k_top}, p >= {args.min_probability:g} (FATROP)": Planner(
-                system, moe, candidates=k_top, min_probability=args.min_probability,
-                solver="fatrop")})
+    planners.update({
+        f"{args.moe} top-1 (FATROP)": Planner(system, moe, solver="fatrop"),
+        f"{args.moe} top-{k_top}, p >= {args.min_probability:g} (FATROP)": Planner(
+            system, moe, candidates=k_top, min_probability=args.min_probability,
+            solver="fatrop")})
     tr = planners[f"{args.moe} top-1"].transcription
     conv = train.converged
     mean, std = train.P[conv].mean(axis=0), train.P[conv].std(axis=0) + 1e-12

@@ -33,8 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="skip the candidates after the first whose gate probability is below P "
                    "[0: polish every candidate]")
     p.add_argument("--solver", choices=("ipopt", "fatrop"), default="ipopt",
-                   help="the NLP solver: IPOPT, or FATROP (stage-wise Riccati; OCPs without "
-                   "path constraints) [ipopt]")
+                   help="the NLP solver: IPOPT, or FATROP (stage-wise Riccati) [ipopt]")
     p.add_argument("--workers", type=int, default=1,
                    help="processes polishing the plans (the model is queried once) [1]")
     p.add_argument("--out", type=Path, metavar="FILE.npz",

@@ -229,8 +229,8 @@ class PlannerSpec:
         replan_every: Seconds between re-solves of a plan in MuJoCo (warm started from the
             rest of the plan and from the model's guesses at the state reached); unset: the
             plan of the initial state is tracked to the end.
-        solver: The polish's NLP solver, "ipopt" or "fatrop" (an OCP without path
-            constraints); the cold starts are IPOPT's.
+        solver: The polish's NLP solver, "ipopt" or "fatrop" (stage-wise Riccati); the
+            cold starts are IPOPT's.
         replan_iterations: In a re-solve, the solver iterations each of the model's guesses
             gets (the rest of the plan keeps the polish's 300).
     """

@@ -1,14 +1,15 @@
 """The OCP of a System for FATROP, CasADi's structure-exploiting (Riccati) interior point solver.
 
 The same problem as ``optimal_control.ocp.Transcription`` (multiple shooting, RK4 substeps,
-free final time; OCPs without path constraints), laid out as FATROP needs
+free final time, path constraints h >= 0 at each substep's start), laid out as FATROP needs
 it: the decision vector stage by stage (x_0, u_0, x_1, u_1, ..., x_N), tf carried as a state
 (tf_{k+1} = tf_k, its bounds on stage 0), each stage's gap constraint x_{k+1} - F(x_k, u_k)
-first and then that stage's other constraints. Solutions are mapped back to the paper's
-trajectory vector, so ``FatropTranscription`` answers ``solve`` and ``polish`` with the
-same ``SolveResult`` as the IPOPT one (cold initial guesses: ``Transcription.guess``).
-FATROP takes no multipliers: a polish starts from the primal guess alone, with a small barrier
-parameter and small pushes off the bounds.
+first and then that stage's other constraints (the initial state on stage 0, the path
+constraints of its substeps, which depend on x_k, tf and u_k alone; the target last).
+Solutions are mapped back to the paper's trajectory vector, so ``FatropTranscription``
+answers ``solve`` and ``polish`` with the same ``SolveResult`` as the IPOPT one (cold initial
+guesses: ``Transcription.guess``). FATROP takes no multipliers: a polish starts from the
+primal guess alone, with a small barrier parameter and small pushes off the bounds.
 
 FATROP 1.1.8 can fail to return: a vehicle cold start (a validation state, the "backward"
 guess) did not return in 3 minutes, inside the solver after 73 iterations (its cap is 1,000).
@@ -23,14 +24,17 @@ import time
 
 import numpy as np
 
-from optimal_control.errors import TrajmoeError
 from optimal_control.ocp import SolveResult, goal_terminal
 from optimal_control.system import System, rk4
 
 #: FATROP's settings for cold starts (IPOPT's tolerance and iteration cap).
 COLD = {"print_level": 0, "tol": 1e-8, "max_iter": 1000}
-#: ... and for a polish from a guess near the optimum.
-POLISH = {**COLD, "max_iter": 300, "mu_init": 1e-6, "bound_push": 1e-8, "bound_frac": 1e-8}
+#: ... and for a polish from a guess near the optimum, to a tolerance of 1e-5: with the
+#: quadrotor's obstacle constraints FATROP's dual infeasibility stalls near 1e-5 at the optimum
+#: (its cost already the reference's to 1e-9), so at 1e-8 it converged from 1 of 20 exact
+#: solutions; at 1e-5 the pendulum's and the vehicle's polishes reach the same optima.
+POLISH = {**COLD, "tol": 1e-5, "max_iter": 300, "mu_init": 1e-6, "bound_push": 1e-8,
+          "bound_frac": 1e-8}
 
 
 class FatropTranscription:
@@ -50,18 +54,13 @@ class FatropTranscription:
         nx, nu, N = system.nx, system.nu, o.n_knots
         self.nx, self.nu, self.N = nx, nu, N
         self.nw = system.trajectory_dim
-        if o.path_constraints is not None:
-            # measured on the quadrotor: polishes from its exact solutions converged on 1 of
-            # 20 states, and a cold start did not end in 10 min
-            raise TrajmoeError(f"{system.name}: FATROP is not supported for an OCP with path "
-                               "constraints; use IPOPT")
-        f = system.dynamics_function()
+        f, path_fn = system.dynamics_function(), system.path_function()
         p = ca.SX.sym("p", 2 * nx)  # x0, target (free entries are ignored through the bounds)
         xs = [ca.SX.sym(f"x{k}", nx + 1) for k in range(N)]  # the state, then tf
         us = [ca.SX.sym(f"u{k}", nu) for k in range(N - 1)]
         R = ca.diag(ca.DM(o.control_weights))
         u_lo, u_hi = o.plan_bounds()
-        w, lbx, ubx, g, equality = [], [], [], [], []
+        w, lbx, ubx, g, equality, path_rows = [], [], [], [], [], []
         J = o.time_weight * xs[0][nx]
         for k in range(N - 1):
             tf_lo, tf_hi = o.tf_bounds if k == 0 else (-np.inf, np.inf)
@@ -70,15 +69,28 @@ class FatropTranscription:
             ubx += [*o.x_upper, tf_hi, *u_hi]
             x, tf, u = xs[k][:nx], xs[k][nx], us[k]
             dt = tf / (N - 1)
-            g.append(xs[k + 1] - ca.vertcat(rk4(f, x, u, dt / o.substeps, o.substeps), tf))
+            x_end, path = x, []
+            for _ in range(o.substeps):
+                if path_fn is not None:
+                    path.append(path_fn(x_end))
+                x_end = rk4(f, x_end, u, dt / o.substeps)
+            g.append(xs[k + 1] - ca.vertcat(x_end, tf))
             equality += [True] * (nx + 1)
             if k == 0:  # stage 0's other constraint: the initial state
                 g.append(x - p[:nx])
                 equality += [False] * nx
+            if path:  # h >= 0 at each substep's start
+                g.append(ca.vertcat(*path))
+                path_rows += range(len(equality), len(equality) + g[-1].shape[0])
+                equality += [False] * g[-1].shape[0]
             J = J + dt * ca.mtimes([u.T, R, u])
         w.append(xs[N - 1])
         lbx += [*o.x_lower, -np.inf]
         ubx += [*o.x_upper, np.inf]
+        if path_fn is not None:
+            g.append(path_fn(xs[N - 1][:nx]))
+            path_rows += range(len(equality), len(equality) + g[-1].shape[0])
+            equality += [False] * g[-1].shape[0]
         g.append(xs[N - 1][:nx] - p[nx:])  # the last stage's: the target (the last nx rows)
         equality += [False] * nx
         self.lbx, self.ubx = np.array(lbx, float), np.array(ubx, float)
@@ -87,6 +99,7 @@ class FatropTranscription:
         for goal in o.goals:
             target, lower, upper = goal_terminal(goal)
             lo, hi = np.zeros(self.ng), np.zeros(self.ng)
+            hi[path_rows] = np.inf
             lo[-nx:], hi[-nx:] = lower, upper
             self.goal_targets.append(target)
             self.goal_lbg.append(lo)

@@ -9,9 +9,9 @@ cold starts run (every goal, every guess), and the plan says so. The model is du
 ``Planner(system, None)`` has no model: it plans by cold starts alone, and as a tracker's
 replanner it re-solves from the rest of the plan alone (the oracle's replanning); with a model,
 a re-solve also polishes its guesses, each for at most ``replan_iterations``. IPOPT or
-FATROP (``solver="fatrop"``: ``optimal_control.fatrop``, for OCPs without path constraints)
-polishes; the cold starts are IPOPT's. ``plan_batch(states, workers=n)`` polishes on ``n``
-processes, each building the system's NLP once; the model is queried once, in the caller.
+FATROP (``solver="fatrop"``: ``optimal_control.fatrop``) polishes; the cold starts are
+IPOPT's. ``plan_batch(states, workers=n)`` polishes on ``n`` processes, each building the
+system's NLP once; the model is queried once, in the caller.
 """
 
 from __future__ import annotations
@@ -60,8 +60,7 @@ class Planner:
             1 … the model's experts (an SNN: 1).
         min_probability: of those, the ones after the first whose gate probability is below
             this are skipped (0: every candidate is polished).
-        solver: the polish's, ``"ipopt"`` or ``"fatrop"`` (an OCP without path
-            constraints); the cold starts are IPOPT's.
+        solver: the polish's, ``"ipopt"`` or ``"fatrop"``; the cold starts are IPOPT's.
         codegen: solve with the system's NLP compiled by gcc (cached per machine; falls back
             to CasADi's interpreted functions without a compiler).
         cold_fallback: run the system's cold starts when no guess converges.

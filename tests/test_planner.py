@@ -77,19 +77,33 @@ def test_top_two_finds_the_optimum_where_the_top_expert_is_of_the_wrong_class(pe
     assert confident.plan(x0).cost == pytest.approx(one.cost, rel=1e-9)
 
 
-def test_fatrop_polishes_to_ipopts_optimum_and_refuses_path_constraints(pendulum):
+def test_fatrop_polishes_to_ipopts_optimum(pendulum):
     system, x0, sols = pendulum
     best = min(sols, key=lambda s: s.cost)
     model = Guesses(system, [s.z for s in sols], order=[0, 1])
     plan = Planner(system, model, candidates=2, solver="fatrop", codegen=False).plan(x0)
-    assert plan.converged and plan.cost == pytest.approx(best.cost, rel=1e-7)
-    np.testing.assert_allclose(plan.z, best.z, atol=1e-5)
+    # FATROP's polish stops at a tolerance of 1e-5 (optimal_control.fatrop.POLISH)
+    assert plan.converged and plan.cost == pytest.approx(best.cost, rel=1e-5)
+    np.testing.assert_allclose(plan.z, best.z, atol=1e-3)
     assert plan.iterations <= 4  # no multipliers: a few more than IPOPT's polish
-    with pytest.raises(TrajmoeError, match="quadrotor: FATROP is not supported for an OCP "
-                       "with path constraints"):
-        Planner(get_system("quadrotor"), None, solver="fatrop", codegen=False)
     with pytest.raises(TrajmoeError, match="solver must be one of ipopt, fatrop"):
         Planner(system, model, solver="snopt", codegen=False)
+
+
+def test_fatrop_polishes_an_ocp_with_path_constraints():
+    # the quadrotor among its obstacles: h >= 0 at every substep, stage by stage for FATROP
+    system = get_system("quadrotor")
+    x0 = np.zeros(12)
+    x0[:3] = (0.5, -5.5, 1.5)
+    exact = Transcription(system).solve_cold(x0, 0, system.ocp.guesses[0])
+    assert exact.converged
+    model = Guesses(system, [exact.z], order=[0])
+    plan = Planner(system, model, solver="fatrop", codegen=False).plan(x0)
+    assert plan.converged and not plan.cold
+    assert plan.cost == pytest.approx(exact.cost, rel=1e-5)
+    h = system.path_function()
+    X = system.unpack(plan.z)[0]
+    assert min(float(np.min(np.asarray(h(x)))) for x in X) > -1e-6  # outside every obstacle
 
 
 def test_a_batch_on_two_worker_processes_plans_as_one_does(pendulum):
