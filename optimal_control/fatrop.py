@@ -32,7 +32,7 @@ COLD = {"print_level": 0, "tol": 1e-8, "max_iter": 1000}
 #: ... and for a polish from a guess near the optimum, to a tolerance of 1e-5: with the
 #: quadrotor's obstacle constraints FATROP's dual infeasibility stalls near 1e-5 at the optimum
 #: (its cost already the reference's to 1e-9), so at 1e-8 it converged from 1 of 20 exact
-#: solutions; at 1e-5 the pendulum's and the vehicle's polishes reach the same optima.
+#: solutions; at 1e-5 the pendulum's and the vehicle's polishes reach the optimum as often.
 POLISH = {**COLD, "tol": 1e-5, "max_iter": 300, "mu_init": 1e-6, "bound_push": 1e-8,
           "bound_frac": 1e-8}
 
