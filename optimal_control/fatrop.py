@@ -24,8 +24,8 @@ import time
 
 import numpy as np
 
-from optimal_control.ocp import SolveResult, goal_terminal
-from optimal_control.system import System, rk4
+from optimal_control.ocp import SolveResult, goal_terminal, interval_function
+from optimal_control.system import System
 
 #: FATROP's settings for cold starts (IPOPT's tolerance and iteration cap).
 COLD = {"print_level": 0, "tol": 1e-8, "max_iter": 1000}
@@ -54,7 +54,7 @@ class FatropTranscription:
         nx, nu, N = system.nx, system.nu, o.n_knots
         self.nx, self.nu, self.N = nx, nu, N
         self.nw = system.trajectory_dim
-        f, path_fn = system.dynamics_function(), system.path_function()
+        interval, path_fn = interval_function(system), system.path_function()
         p = ca.SX.sym("p", 2 * nx)  # x0, target (free entries are ignored through the bounds)
         xs = [ca.SX.sym(f"x{k}", nx + 1) for k in range(N)]  # the state, then tf
         us = [ca.SX.sym(f"u{k}", nu) for k in range(N - 1)]
@@ -69,18 +69,14 @@ class FatropTranscription:
             ubx += [*o.x_upper, tf_hi, *u_hi]
             x, tf, u = xs[k][:nx], xs[k][nx], us[k]
             dt = tf / (N - 1)
-            x_end, path = x, []
-            for _ in range(o.substeps):
-                if path_fn is not None:
-                    path.append(path_fn(x_end))
-                x_end = rk4(f, x_end, u, dt / o.substeps)
+            x_end, path = interval(x, u, dt / o.substeps)
             g.append(xs[k + 1] - ca.vertcat(x_end, tf))
             equality += [True] * (nx + 1)
             if k == 0:  # stage 0's other constraint: the initial state
                 g.append(x - p[:nx])
                 equality += [False] * nx
-            if path:  # h >= 0 at each substep's start
-                g.append(ca.vertcat(*path))
+            if path.numel():  # h >= 0 at each substep's start
+                g.append(path)
                 path_rows += range(len(equality), len(equality) + g[-1].shape[0])
                 equality += [False] * g[-1].shape[0]
             J = J + dt * ca.mtimes([u.T, R, u])

@@ -90,6 +90,22 @@ def goal_terminal(goal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return target, np.where(free, -np.inf, 0.0), np.where(free, np.inf, 0.0)
 
 
+def interval_function(system: System):
+    """One interval of the OCP as an SX function ``(x, u, h) -> (x_end, H)``: the state after
+    ``substeps`` RK4 steps of size h with u held, and the path constraints (H >= 0) at each
+    substep's start (empty without path constraints)."""
+    import casadi as ca
+
+    f, path_fn = system.dynamics_function(), system.path_function()
+    x, u, h = ca.SX.sym("x", system.nx), ca.SX.sym("u", system.nu), ca.SX.sym("h")
+    x_end, path = x, []
+    for _ in range(system.ocp.substeps):
+        if path_fn is not None:
+            path.append(path_fn(x_end))
+        x_end = rk4(f, x_end, u, h)
+    return ca.Function("interval", [x, u, h], [x_end, ca.vertcat(*path)])
+
+
 def build_nlp(system: System) -> dict:
     """The OCP's NLP as CasADi's ``{"x", "p", "f", "g"}``: ``x`` the trajectory vector, ``p``
     (x0, target), ``g`` the initial, gap and terminal constraints, then the path constraints."""
@@ -97,17 +113,11 @@ def build_nlp(system: System) -> dict:
 
     o = system.ocp
     nx, nu, N = system.nx, system.nu, o.n_knots
-    f, path_fn = system.dynamics_function(), system.path_function()
-    # one interval (its RK4 substeps; the path constraints at each substep's start) is one SX
-    # function mapped over the knots: the generated code holds its derivatives once, not N - 1
-    # times, so it compiles in seconds and its Hessian evaluates several times faster
-    x, u, h = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("h")
-    x_end, path = x, []
-    for _ in range(o.substeps):
-        if path_fn is not None:
-            path.append(path_fn(x_end))
-        x_end = rk4(f, x_end, u, h)
-    interval = ca.Function("interval", [x, u, h], [x_end, ca.vertcat(*path)])
+    path_fn = system.path_function()
+    # one interval is one SX function mapped over the knots: the generated code holds its
+    # derivatives once, not N - 1 times, so it compiles in seconds and its Hessian evaluates
+    # several times faster
+    interval = interval_function(system)
 
     w = ca.MX.sym("w", system.trajectory_dim)
     p = ca.MX.sym("p", 2 * nx)  # x0, target (free entries are ignored through the bounds)
