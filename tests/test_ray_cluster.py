@@ -167,14 +167,16 @@ def test_generate_survives_a_killed_node(cluster, tmp_path):
     try:
         # kill the second node once the run is under way and that node is solving a shard (the
         # driver is attached to the head: Ray prefers it among the nodes of one host)
-        deadline = time.time() + 120
+        # (what the loop saw is kept: asked again, the task may have ended in between)
+        deadline, busy = time.time() + 120, False
         while time.time() < deadline and run.poll() is None:
             started = any((out / ".work" / "phase-00").glob("shard-*.parquet"))
-            if started and _running_task(node2):
+            busy = started and _running_task(node2)
+            if busy:
                 break
             time.sleep(0.05)
-        assert run.poll() is None, "the run ended before the second node could be killed"
-        assert _running_task(node2), "the second node never ran a task"
+        assert busy, ("the run ended before the second node could be killed"
+                      if run.poll() is not None else "the second node never ran a task")
         _kill_node(node2)
         _, stderr = run.communicate(timeout=300)
     finally:
