@@ -12,6 +12,12 @@ compiled NLP (IPOPT unless the row names FATROP) and keeps its best converged so
   states (standardised; scikit-learn) as warm starts;
 - SNN and MoE top-1, MoE top-k (k = its experts), and top-k without the candidates the gate
   gives less than ``--min-probability``: ``Planner`` (the model's guesses polished);
+- the gate-filtered top-k row again, each guess polished with the multipliers of the training
+  solution nearest to it among the state's 10 nearest training states (Lembono et al.'s memory
+  of motion: the dataset's solutions with their multipliers). A dataset holds no multipliers,
+  so this memory is built ahead of the timed rows (each training solution that is a neighbour
+  of a benchmark state polished from itself; its time per solution is printed), as the model's
+  fit is;
 - the MoE rows with FATROP polishing (``Planner(..., solver="fatrop")``); no FATROP
   multi-start, as one of its cold starts on the vehicle does not return
   (``optimal_control.fatrop``).
@@ -48,6 +54,7 @@ from optimal_control.planner import Planner  # noqa: E402
 from optimal_control.system import nearest_goal_labels  # noqa: E402
 
 WITHIN = 1e-3  # 0.1 % of the reference cost
+MEMORY_NEIGHBOURS = 10  # the training states whose solutions may lend a guess multipliers
 
 
 def best_of(tr, x0, starts):
@@ -126,10 +133,50 @@ def main(argv=None) -> int:
             return p.cost, p.total_iterations
         return run
 
+    # the multiplier memory: the solutions of the benchmark states' nearest training states,
+    # each polished from itself (IPOPT's multipliers at that optimum)
+    memory_rows = f"{args.moe} top-{k_top}, p >= {args.min_probability:g}"
+    memory_planner = planners[memory_rows]
+    near = nn.kneighbors((states - mean) / std, n_neighbors=MEMORY_NEIGHBOURS,
+                         return_distance=False)
+    memory, t0 = {}, time.perf_counter()
+    for i in tqdm(np.unique(near), desc="multiplier memory", unit="solution", leave=False):
+        goal = int(nearest_goal_labels(system, train_Z[i][None])[0])
+        r = tr.polish(train.P[conv][i], goal, train_Z[i])
+        if r.converged:
+            memory[i] = (r.lam_x, r.lam_g)
+    print(f"multiplier memory: {len(memory)} of {len(np.unique(near))} training solutions, "
+          f"{1e3 * (time.perf_counter() - t0) / max(len(np.unique(near)), 1):.1f} ms each "
+          "(ahead of the timed rows)")
+
+    def with_multipliers(x0):
+        _, Z = memory_planner.guesses(x0[None])
+        idx = nn.kneighbors(((x0 - mean) / std)[None], n_neighbors=MEMORY_NEIGHBOURS,
+                            return_distance=False)[0]
+        idx = [i for i in idx if i in memory]
+        cost, iterations = np.inf, 0
+        for z in Z[0]:
+            if not np.isfinite(z).all():
+                continue
+            lam_x, lam_g = (memory[min(idx, key=lambda i: np.sum((train_Z[i] - z) ** 2))]
+                            if idx else (None, None))
+            goal = int(nearest_goal_labels(system, z[None])[0])
+            r = tr.polish(x0, goal, z, lam_x=lam_x, lam_g=lam_g)
+            iterations += r.iterations
+            if r.converged:
+                cost = min(cost, r.cost)
+        if not np.isfinite(cost):  # as the Planner does: the cold starts
+            cost, more = multi_start(x0)
+            iterations += more
+        return cost, iterations
+
     methods = {"multi-start online": multi_start, "one cold start": one_cold,
                "1-NN warm start": neighbours(1),
                f"{args.neighbours}-NN warm start": neighbours(args.neighbours),
                **{name: planned(p) for name, p in planners.items()}}
+    methods = {**{k: v for k, v in methods.items() if "FATROP" not in k},
+               f"{memory_rows}, neighbour multipliers": with_multipliers,
+               **{k: v for k, v in methods.items() if "FATROP" in k}}
 
     results = {}
     for name, method in methods.items():
@@ -149,12 +196,12 @@ def main(argv=None) -> int:
     base = results["multi-start online"]["median_ms"]
     print(f"{system.name}: {len(states)} validation states of {args.run}, reference: the "
           "dataset's cost (multi-start with neighbour sweeps)")
-    head = (f"{'method':<44}{'within 0.1 %':>14}{'median ms':>11}{'p95 ms':>9}"
+    head = (f"{'method':<56}{'within 0.1 %':>14}{'median ms':>11}{'p95 ms':>9}"
             f"{'median its':>12}{'latency / multi-start':>23}")
     print(head + "\n" + "-" * len(head))
     for name, r in results.items():
         r["latency_ratio"] = r["median_ms"] / base
-        print(f"{name:<44}{r['within']:>7}/{r['n']:<6}{r['median_ms']:>11.2f}{r['p95_ms']:>9.1f}"
+        print(f"{name:<56}{r['within']:>7}/{r['n']:<6}{r['median_ms']:>11.2f}{r['p95_ms']:>9.1f}"
               f"{r['median_iterations']:>12.0f}{r['latency_ratio']:>23.3f}")
     if args.out is not None:
         args.out.write_text(json.dumps({"system": system.name, "run": str(args.run),

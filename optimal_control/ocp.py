@@ -244,16 +244,19 @@ class Transcription:
     def solve_cold(self, x0, goal: int, guess: str) -> SolveResult:
         return self.solve(x0, goal, self.guess(x0, goal, guess))
 
-    def polish(self, x0, goal: int, w0, max_iter: int | None = None) -> SolveResult:
+    def polish(self, x0, goal: int, w0, max_iter: int | None = None, lam_x=None,
+               lam_g=None) -> SolveResult:
         """Solve from a primal guess near the optimum (a learned prediction), clipped to the
-        bounds: IPOPT warm started with zero multipliers (``POLISH_OPTIONS``), stopped after
-        ``max_iter`` iterations (None: the polish's cap, 300)."""
+        bounds: IPOPT warm started (``POLISH_OPTIONS``) with the multipliers ``lam_x``,
+        ``lam_g`` (e.g. a nearby solution's; None: zeros), stopped after ``max_iter``
+        iterations (None: the polish's cap, 300)."""
         cap = POLISH_OPTIONS["ipopt.max_iter"] if max_iter is None else int(max_iter)
         if cap not in self._polish:
             self._polish[cap] = self.nlpsol("polish", {**POLISH_OPTIONS, "ipopt.max_iter": cap})
         w0 = np.clip(np.asarray(w0, float), self.lbx, self.ubx)
-        return self.solve(x0, goal, w0, np.zeros(self.nw), np.zeros(self.ng),
-                          solver=self._polish[cap])
+        lam_x = np.zeros(self.nw) if lam_x is None else lam_x
+        lam_g = np.zeros(self.ng) if lam_g is None else lam_g
+        return self.solve(x0, goal, w0, lam_x, lam_g, solver=self._polish[cap])
 
 
 def cache_dir() -> str:

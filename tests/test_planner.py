@@ -60,6 +60,24 @@ def test_a_polish_from_the_exact_solution_returns_it_in_about_two_iterations(pen
     assert np.median(iterations) <= 2 and max(iterations) <= 3, iterations
 
 
+def test_a_neighbours_multipliers_take_the_polish_to_the_same_optimum_in_fewer_iterations(
+        pendulum):
+    system = pendulum[0]
+    tr = Transcription(system)
+    zero, lent = [], []
+    for x0 in np.random.default_rng(1).uniform(-2, 2, (4, 2)):
+        neighbour = tr.solve_cold(x0 + 0.05, 0, "default")
+        exact = tr.solve_cold(x0, 0, "default")
+        assert neighbour.converged and exact.converged
+        plain = tr.polish(x0, 0, neighbour.z)
+        warm = tr.polish(x0, 0, neighbour.z, lam_x=neighbour.lam_x, lam_g=neighbour.lam_g)
+        for r in (plain, warm):
+            assert r.converged and r.cost == pytest.approx(exact.cost, rel=1e-6)
+        zero.append(plain.iterations)
+        lent.append(warm.iterations)
+    assert sum(lent) < sum(zero), (lent, zero)
+
+
 def test_top_two_finds_the_optimum_where_the_top_expert_is_of_the_wrong_class(pendulum):
     system, x0, sols = pendulum
     best, worse = np.argsort([s.cost for s in sols])
