@@ -32,7 +32,7 @@ multi-start's.
 
 ``--run``: an experiment's output directory (``trajmoe run`` / ``reproduce``: data/train,
 data/validation, models/). One process, one thread of the solver: latencies are per state,
-sequential.
+sequential, the methods taking turns on each state.
 """
 
 from __future__ import annotations
@@ -178,21 +178,26 @@ def main(argv=None) -> int:
                f"{memory_rows}, neighbour multipliers": with_multipliers,
                **{k: v for k, v in methods.items() if "FATROP" in k}}
 
-    results = {}
-    for name, method in methods.items():
-        cost, its, secs = np.empty(len(states)), np.empty(len(states)), np.empty(len(states))
+    # the methods take turns on each state (each state's order rotated), so a drift of the
+    # host's speed during the run weighs on every method alike, not on the ones timed last
+    names = list(methods)
+    cost, its, secs = (np.empty((len(names), len(states))) for _ in range(3))
+    for method in methods.values():
         method(states[0])  # warm up (first calls of the model and the solver), not timed
-        for i, x0 in enumerate(tqdm(states, desc=name, unit="state", leave=False)):
+    for i, x0 in enumerate(tqdm(states, desc="states", unit="state", leave=False)):
+        for j in np.roll(np.arange(len(names)), -i):
             t0 = time.perf_counter()
-            cost[i], its[i] = method(x0)
-            secs[i] = time.perf_counter() - t0
-        within = cost <= reference + WITHIN * np.abs(reference)
+            cost[j, i], its[j, i] = methods[names[j]](x0)
+            secs[j, i] = time.perf_counter() - t0
+    results = {}
+    for j, name in enumerate(names):
+        within = cost[j] <= reference + WITHIN * np.abs(reference)
         results[name] = {"within": int(within.sum()), "n": len(states),
-                         "median_ms": float(np.median(secs) * 1e3),
-                         "p95_ms": float(np.percentile(secs, 95) * 1e3),
-                         "median_iterations": float(np.median(its)),
+                         "median_ms": float(np.median(secs[j]) * 1e3),
+                         "p95_ms": float(np.percentile(secs[j], 95) * 1e3),
+                         "median_iterations": float(np.median(its[j])),
                          "cheaper_than_reference": int(np.sum(
-                             cost < reference - WITHIN * np.abs(reference)))}
+                             cost[j] < reference - WITHIN * np.abs(reference)))}
     base = results["multi-start online"]["median_ms"]
     print(f"{system.name}: {len(states)} validation states of {args.run}, reference: the "
           "dataset's cost (multi-start with neighbour sweeps)")
