@@ -107,9 +107,9 @@ def main(argv=None) -> int:
             solver="fatrop")})
     tr = planners[f"{args.moe} top-1"].transcription
     conv = train.converged
-    mean, std = train.P[conv].mean(axis=0), train.P[conv].std(axis=0) + 1e-12
-    nn = NearestNeighbors(n_neighbors=args.neighbours).fit((train.P[conv] - mean) / std)
-    train_Z = train.Z[conv]
+    train_P, train_Z = train.P[conv], train.Z[conv]
+    mean, std = train_P.mean(axis=0), train_P.std(axis=0) + 1e-12
+    nn = NearestNeighbors(n_neighbors=args.neighbours).fit((train_P - mean) / std)
     goals, guesses = range(len(system.ocp.goals)), system.ocp.guesses
 
     def multi_start(x0):
@@ -142,7 +142,7 @@ def main(argv=None) -> int:
     memory, t0 = {}, time.perf_counter()
     for i in tqdm(np.unique(near), desc="multiplier memory", unit="solution", leave=False):
         goal = int(nearest_goal_labels(system, train_Z[i][None])[0])
-        r = tr.polish(train.P[conv][i], goal, train_Z[i])
+        r = tr.polish(train_P[i], goal, train_Z[i])
         if r.converged:
             memory[i] = (r.lam_x, r.lam_g)
     print(f"multiplier memory: {len(memory)} of {len(np.unique(near))} training solutions, "
