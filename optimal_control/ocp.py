@@ -254,8 +254,12 @@ class Transcription:
         if cap not in self._polish:
             self._polish[cap] = self.nlpsol("polish", {**POLISH_OPTIONS, "ipopt.max_iter": cap})
         w0 = np.clip(np.asarray(w0, float), self.lbx, self.ubx)
-        lam_x = np.zeros(self.nw) if lam_x is None else lam_x
-        lam_g = np.zeros(self.ng) if lam_g is None else lam_g
+        lam_x = np.zeros(self.nw) if lam_x is None else np.asarray(lam_x, float)
+        lam_g = np.zeros(self.ng) if lam_g is None else np.asarray(lam_g, float)
+        if lam_x.shape != (self.nw,) or lam_g.shape != (self.ng,):
+            raise ValueError(f"multipliers of {self.system.name}'s NLP have shapes "
+                             f"({self.nw},) and ({self.ng},), got {lam_x.shape} and "
+                             f"{lam_g.shape}")
         return self.solve(x0, goal, w0, lam_x, lam_g, solver=self._polish[cap])
 
 

@@ -76,6 +76,8 @@ def test_a_neighbours_multipliers_take_the_polish_to_the_same_optimum_in_fewer_i
         zero.append(plain.iterations)
         lent.append(warm.iterations)
     assert sum(lent) < sum(zero), (lent, zero)
+    with pytest.raises(ValueError, match="multipliers"):
+        tr.polish(x0, 0, neighbour.z, lam_x=neighbour.lam_x[:-1], lam_g=neighbour.lam_g)
 
 
 def test_top_two_finds_the_optimum_where_the_top_expert_is_of_the_wrong_class(pendulum):
