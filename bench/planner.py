@@ -59,10 +59,10 @@ MEMORY_NEIGHBOURS = 10  # the training states whose solutions may lend a guess m
 
 def best_of(tr, x0, starts):
     """(cost, total iterations) of the best converged solve over ``starts`` [(goal, guess or
-    z, cold?)]."""
+    z, cold?[, (lam_x, lam_g) of a polish])]."""
     cost, iterations = np.inf, 0
-    for goal, start, cold in starts:
-        r = tr.solve_cold(x0, goal, start) if cold else tr.polish(x0, goal, start)
+    for goal, start, cold, *lam in starts:
+        r = tr.solve_cold(x0, goal, start) if cold else tr.polish(x0, goal, start, None, *lam)
         iterations += r.iterations
         if r.converged:
             cost = min(cost, r.cost)
@@ -139,14 +139,14 @@ def main(argv=None) -> int:
     memory_planner = planners[memory_rows]
     near = nn.kneighbors((states - mean) / std, n_neighbors=MEMORY_NEIGHBOURS,
                          return_distance=False)
-    memory, t0 = {}, time.perf_counter()
-    for i in tqdm(np.unique(near), desc="multiplier memory", unit="solution", leave=False):
+    needed, memory, t0 = np.unique(near), {}, time.perf_counter()
+    for i in tqdm(needed, desc="multiplier memory", unit="solution", leave=False):
         goal = int(nearest_goal_labels(system, train_Z[i][None])[0])
         r = tr.polish(train_P[i], goal, train_Z[i])
         if r.converged:
             memory[i] = (r.lam_x, r.lam_g)
-    print(f"multiplier memory: {len(memory)} of {len(np.unique(near))} training solutions, "
-          f"{1e3 * (time.perf_counter() - t0) / max(len(np.unique(near)), 1):.1f} ms each "
+    print(f"multiplier memory: {len(memory)} of {len(needed)} training solutions, "
+          f"{1e3 * (time.perf_counter() - t0) / max(len(needed), 1):.1f} ms each "
           "(ahead of the timed rows)")
 
     def with_multipliers(x0):
@@ -154,29 +154,22 @@ def main(argv=None) -> int:
         idx = nn.kneighbors(((x0 - mean) / std)[None], n_neighbors=MEMORY_NEIGHBOURS,
                             return_distance=False)[0]
         idx = [i for i in idx if i in memory]
-        cost, iterations = np.inf, 0
-        for z in Z[0]:
-            if not np.isfinite(z).all():
-                continue
-            lam_x, lam_g = (memory[min(idx, key=lambda i: np.sum((train_Z[i] - z) ** 2))]
-                            if idx else (None, None))
-            goal = int(nearest_goal_labels(system, z[None])[0])
-            r = tr.polish(x0, goal, z, lam_x=lam_x, lam_g=lam_g)
-            iterations += r.iterations
-            if r.converged:
-                cost = min(cost, r.cost)
+        starts = [(int(nearest_goal_labels(system, z[None])[0]), z, False,
+                   *(memory[min(idx, key=lambda i: np.sum((train_Z[i] - z) ** 2))]
+                     if idx else ()))
+                  for z in Z[0] if np.isfinite(z).all()]
+        cost, iterations = best_of(tr, x0, starts)
         if not np.isfinite(cost):  # as the Planner does: the cold starts
             cost, more = multi_start(x0)
             iterations += more
         return cost, iterations
 
+    ipopt = {name: planned(p) for name, p in planners.items() if "FATROP" not in name}
+    fatrop = {name: planned(p) for name, p in planners.items() if "FATROP" in name}
     methods = {"multi-start online": multi_start, "one cold start": one_cold,
                "1-NN warm start": neighbours(1),
                f"{args.neighbours}-NN warm start": neighbours(args.neighbours),
-               **{name: planned(p) for name, p in planners.items()}}
-    methods = {**{k: v for k, v in methods.items() if "FATROP" not in k},
-               f"{memory_rows}, neighbour multipliers": with_multipliers,
-               **{k: v for k, v in methods.items() if "FATROP" in k}}
+               **ipopt, f"{memory_rows}, neighbour multipliers": with_multipliers, **fatrop}
 
     # the methods take turns on each state (each state's order rotated), so a drift of the
     # host's speed during the run weighs on every method alike, not on the ones timed last

@@ -61,6 +61,12 @@ class FatropTranscription:
         R = ca.diag(ca.DM(o.control_weights))
         u_lo, u_hi = o.plan_bounds()
         w, lbx, ubx, g, equality, path_rows = [], [], [], [], [], []
+
+        def add_path(h):  # h >= 0: rows whose upper bound is lifted per goal below
+            g.append(h)
+            path_rows.extend(range(len(equality), len(equality) + h.shape[0]))
+            equality.extend([False] * h.shape[0])
+
         J = o.time_weight * xs[0][nx]
         for k in range(N - 1):
             tf_lo, tf_hi = o.tf_bounds if k == 0 else (-np.inf, np.inf)
@@ -75,18 +81,14 @@ class FatropTranscription:
             if k == 0:  # stage 0's other constraint: the initial state
                 g.append(x - p[:nx])
                 equality += [False] * nx
-            if path.numel():  # h >= 0 at each substep's start
-                g.append(path)
-                path_rows += range(len(equality), len(equality) + g[-1].shape[0])
-                equality += [False] * g[-1].shape[0]
+            if path.numel():  # at each substep's start
+                add_path(path)
             J = J + dt * ca.mtimes([u.T, R, u])
         w.append(xs[N - 1])
         lbx += [*o.x_lower, -np.inf]
         ubx += [*o.x_upper, np.inf]
         if path_fn is not None:
-            g.append(path_fn(xs[N - 1][:nx]))
-            path_rows += range(len(equality), len(equality) + g[-1].shape[0])
-            equality += [False] * g[-1].shape[0]
+            add_path(path_fn(xs[N - 1][:nx]))
         g.append(xs[N - 1][:nx] - p[nx:])  # the last stage's: the target (the last nx rows)
         equality += [False] * nx
         self.lbx, self.ubx = np.array(lbx, float), np.array(ubx, float)
