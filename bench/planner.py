@@ -12,12 +12,12 @@ compiled NLP (IPOPT unless the row names FATROP) and keeps its best converged so
   states (standardised; scikit-learn) as warm starts;
 - SNN and MoE top-1, MoE top-k (k = its experts), and top-k without the candidates the gate
   gives less than ``--min-probability``: ``Planner`` (the model's guesses polished);
-- the gate-filtered top-k row again, each guess polished with the multipliers of the training
-  solution nearest to it among the state's 10 nearest training states (Lembono et al.'s memory
-  of motion: the dataset's solutions with their multipliers). A dataset holds no multipliers,
-  so this memory is built ahead of the timed rows (each training solution that is a neighbour
-  of a benchmark state polished from itself; its time per solution is printed), as the model's
-  fit is;
+- the gate-filtered top-k row again with a ``MultiplierMemory`` of the training set
+  (Lembono et al.'s memory of motion): each guess polished from the multipliers of the training
+  solution nearest to it among the state's 10 nearest training states (IPOPT's monotone barrier,
+  tolerance 1e-4: ``MULTIPLIER_POLISH_OPTIONS``). A dataset holds no multipliers, so the memory
+  is filled ahead of the timed rows (each training solution that is a neighbour of a benchmark
+  state polished from itself; its time per solution is printed), as the model's fit is;
 - the MoE rows with FATROP polishing (``Planner(..., solver="fatrop")``); no FATROP
   multi-start, as one of its cold starts on the vehicle does not return
   (``optimal_control.fatrop``).
@@ -50,19 +50,18 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from moe import load_model  # noqa: E402
 from optimal_control.dataset import load_dataset  # noqa: E402
-from optimal_control.planner import Planner  # noqa: E402
+from optimal_control.planner import MultiplierMemory, Planner  # noqa: E402
 from optimal_control.system import nearest_goal_labels  # noqa: E402
 
 WITHIN = 1e-3  # 0.1 % of the reference cost
-MEMORY_NEIGHBOURS = 10  # the training states whose solutions may lend a guess multipliers
 
 
 def best_of(tr, x0, starts):
     """(cost, total iterations) of the best converged solve over ``starts`` [(goal, guess or
-    z, cold?[, (lam_x, lam_g) of a polish])]."""
+    z, cold?)]."""
     cost, iterations = np.inf, 0
-    for goal, start, cold, *lam in starts:
-        r = tr.solve_cold(x0, goal, start) if cold else tr.polish(x0, goal, start, None, *lam)
+    for goal, start, cold in starts:
+        r = tr.solve_cold(x0, goal, start) if cold else tr.polish(x0, goal, start)
         iterations += r.iterations
         if r.converged:
             cost = min(cost, r.cost)
@@ -134,42 +133,25 @@ def main(argv=None) -> int:
         return run
 
     # the multiplier memory: the solutions of the benchmark states' nearest training states,
-    # each polished from itself (IPOPT's multipliers at that optimum)
+    # each polished from itself (IPOPT's multipliers at that optimum), ahead of the timed rows
     memory_rows = f"{args.moe} top-{k_top}, p >= {args.min_probability:g}"
-    memory_planner = planners[memory_rows]
-    near = nn.kneighbors((states - mean) / std, n_neighbors=MEMORY_NEIGHBOURS,
-                         return_distance=False)
-    needed, memory, t0 = np.unique(near), {}, time.perf_counter()
-    for i in tqdm(needed, desc="multiplier memory", unit="solution", leave=False):
-        goal = int(nearest_goal_labels(system, train_Z[i][None])[0])
-        r = tr.polish(train_P[i], goal, train_Z[i])
-        if r.converged:
-            memory[i] = (r.lam_x, r.lam_g)
-    print(f"multiplier memory: {len(memory)} of {len(needed)} training solutions, "
-          f"{1e3 * (time.perf_counter() - t0) / max(len(needed), 1):.1f} ms each "
+    memory = MultiplierMemory.from_dataset(train)
+    t0 = time.perf_counter()
+    with tqdm(total=len(np.unique(memory.near(states))), desc="multiplier memory",
+              unit="solution", leave=False) as bar:
+        lent = memory.fill(states, progress=lambda k: bar.update(k - bar.n))
+    print(f"multiplier memory: {lent} of {bar.n} training solutions, "
+          f"{1e3 * (time.perf_counter() - t0) / max(bar.n, 1):.1f} ms each "
           "(ahead of the timed rows)")
-
-    def with_multipliers(x0):
-        _, Z = memory_planner.guesses(x0[None])
-        idx = nn.kneighbors(((x0 - mean) / std)[None], n_neighbors=MEMORY_NEIGHBOURS,
-                            return_distance=False)[0]
-        idx = [i for i in idx if i in memory]
-        starts = [(int(nearest_goal_labels(system, z[None])[0]), z, False,
-                   *(memory[min(idx, key=lambda i: np.sum((train_Z[i] - z) ** 2))]
-                     if idx else ()))
-                  for z in Z[0] if np.isfinite(z).all()]
-        cost, iterations = best_of(tr, x0, starts)
-        if not np.isfinite(cost):  # as the Planner does: the cold starts
-            cost, more = multi_start(x0)
-            iterations += more
-        return cost, iterations
+    planners[f"{memory_rows}, multiplier memory"] = Planner(
+        system, moe, candidates=k_top, min_probability=args.min_probability, memory=memory)
 
     ipopt = {name: planned(p) for name, p in planners.items() if "FATROP" not in name}
     fatrop = {name: planned(p) for name, p in planners.items() if "FATROP" in name}
     methods = {"multi-start online": multi_start, "one cold start": one_cold,
                "1-NN warm start": neighbours(1),
                f"{args.neighbours}-NN warm start": neighbours(args.neighbours),
-               **ipopt, f"{memory_rows}, neighbour multipliers": with_multipliers, **fatrop}
+               **ipopt, **fatrop}
 
     # the methods take turns on each state (each state's order rotated), so a drift of the
     # host's speed during the run weighs on every method alike, not on the ones timed last

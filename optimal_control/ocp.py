@@ -67,6 +67,13 @@ POLISH_OPTIONS = {**WARM_OPTIONS, "ipopt.mu_init": 1e-9, "ipopt.mu_strategy": "a
                       "bound_push", "bound_frac", "slack_bound_push", "slack_bound_frac",
                       "mult_bound_push")}}
 
+#: A polish that starts from a nearby optimum's multipliers (``MultiplierMemory``): those steps
+#: are no longer short, so the monotone barrier from 1e-9 takes fewer iterations than the
+#: adaptive one, and IPOPT stops at a scaled KKT error of 1e-4 (the quadrotor's MoE guesses, 800
+#: validation states: 4 iterations against 6 at 1e-8, the same costs within 0.1 %).
+MULTIPLIER_POLISH_OPTIONS = {**POLISH_OPTIONS, "ipopt.mu_strategy": "monotone",
+                             "ipopt.tol": 1e-4}
+
 
 @dataclass
 class SolveResult:
@@ -247,12 +254,14 @@ class Transcription:
     def polish(self, x0, goal: int, w0, max_iter: int | None = None, lam_x=None,
                lam_g=None) -> SolveResult:
         """Solve from a primal guess near the optimum (a learned prediction), clipped to the
-        bounds: IPOPT warm started (``POLISH_OPTIONS``) with the multipliers ``lam_x``,
-        ``lam_g`` (e.g. a nearby solution's; None: zeros), stopped after ``max_iter``
-        iterations (None: the polish's cap, 300)."""
+        bounds: IPOPT warm started from zero multipliers (``POLISH_OPTIONS``) or from
+        ``lam_x``, ``lam_g`` (a nearby solution's: ``MULTIPLIER_POLISH_OPTIONS``), stopped
+        after ``max_iter`` iterations (None: the polish's cap, 300)."""
         cap = POLISH_OPTIONS["ipopt.max_iter"] if max_iter is None else int(max_iter)
-        if cap not in self._polish:
-            self._polish[cap] = self.nlpsol("polish", {**POLISH_OPTIONS, "ipopt.max_iter": cap})
+        lent = lam_x is not None or lam_g is not None
+        if (cap, lent) not in self._polish:
+            options = MULTIPLIER_POLISH_OPTIONS if lent else POLISH_OPTIONS
+            self._polish[cap, lent] = self.nlpsol("polish", {**options, "ipopt.max_iter": cap})
         w0 = np.clip(np.asarray(w0, float), self.lbx, self.ubx)
         lam_x = np.zeros(self.nw) if lam_x is None else np.asarray(lam_x, float)
         lam_g = np.zeros(self.ng) if lam_g is None else np.asarray(lam_g, float)
@@ -260,7 +269,7 @@ class Transcription:
             raise ValueError(f"multipliers of {self.system.name}'s NLP have shapes "
                              f"({self.nw},) and ({self.ng},), got {lam_x.shape} and "
                              f"{lam_g.shape}")
-        return self.solve(x0, goal, w0, lam_x, lam_g, solver=self._polish[cap])
+        return self.solve(x0, goal, w0, lam_x, lam_g, solver=self._polish[cap, lent])
 
 
 def cache_dir() -> str:

@@ -12,6 +12,10 @@ a re-solve also polishes its guesses, each for at most ``replan_iterations``. IP
 FATROP (``solver="fatrop"``: ``optimal_control.fatrop``) polishes; the cold starts are
 IPOPT's. ``plan_batch(states, workers=n)`` polishes on ``n`` processes, each building the
 system's NLP once; the model is queried once, in the caller.
+
+``Planner(..., memory=MultiplierMemory.from_dataset(train))``: each guess also starts from the
+multipliers of a nearby training optimum (Lembono et al.'s memory of motion) instead of zeros,
+which saves the iterations in which IPOPT's multipliers grow (the quadrotor: 10 → 4-6).
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 from optimal_control.errors import TrajmoeError
 from optimal_control.system import System, nearest_goal_labels
 
-__all__ = ["Plan", "Planner"]
+__all__ = ["MultiplierMemory", "Plan", "Planner"]
 
 
 @dataclass
@@ -49,6 +53,105 @@ class Plan:
     status: str
 
 
+class MultiplierMemory:
+    """Training optima with their multipliers, for polishes that start from a neighbour's.
+
+    For a state ``x0`` and a guess ``z``, ``multipliers(x0, z)`` gives the multipliers of the
+    training solution nearest to ``z`` among the solutions of ``x0``'s ``neighbours`` nearest
+    training states (states scaled by the system's sampling box, as the generator's neighbour
+    sweeps are). A dataset keeps no multipliers, so each is that solution polished from itself
+    (IPOPT at that optimum; ~13 ms a solution on the quadrotor), the first time it is asked for
+    or ahead of time with ``fill(states)``; a solution whose polish fails lends none.
+
+    Args:
+        system: the System of the training set.
+        states, solutions, goals: the training optima, (n, nx), (n, m) and (n,) goal indices.
+        neighbours: how many nearest training states may lend a guess their multipliers.
+        codegen: polish with the system's compiled NLP (as the Planner does).
+    """
+
+    def __init__(self, system: System, states, solutions, goals, *, neighbours: int = 10,
+                 codegen: bool = True):
+        from scipy.spatial import cKDTree
+
+        from optimal_control.ocp import Transcription, compile_library
+
+        P, Z = np.asarray(states, float), np.asarray(solutions, float)
+        goals = np.asarray(goals, dtype=np.int64)
+        if P.ndim != 2 or P.shape[1] != system.nx or len(P) == 0:
+            raise TrajmoeError(f"a memory of {system.name} needs states of {system.nx} entries, "
+                               f"got shape {P.shape}")
+        if Z.shape != (len(P), system.trajectory_dim) or goals.shape != (len(P),):
+            raise TrajmoeError(f"a memory of {len(P)} states needs ({len(P)}, "
+                               f"{system.trajectory_dim}) solutions and {len(P)} goals, got "
+                               f"{Z.shape} and {goals.shape}")
+        if not (np.isfinite(P).all() and np.isfinite(Z).all()):
+            raise TrajmoeError("a memory holds converged solutions only (finite states and "
+                               "solutions)")
+        if not (isinstance(neighbours, int | np.integer) and neighbours >= 1):
+            raise TrajmoeError(f"neighbours must be a whole number >= 1, got {neighbours!r}")
+        self.system, self.P, self.Z, self.goals = system, P, Z, goals
+        self.neighbours = min(int(neighbours), len(P))
+        lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
+        self._lo, self._scale = lo, np.where(hi > lo, hi - lo, 1.0)
+        self._tree = cKDTree((P - lo) / self._scale)
+        self._tr = Transcription(system, library=compile_library(system) if codegen else None)
+        self._lam: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
+
+    @classmethod
+    def from_dataset(cls, dataset, **kwargs) -> MultiplierMemory:
+        """The memory of a loaded dataset's converged samples."""
+        ok = dataset.converged
+        return cls(dataset.system, dataset.P[ok], dataset.Z[ok], dataset.meta["goal"][ok],
+                   **kwargs)
+
+    def __len__(self) -> int:
+        return len(self.P)
+
+    def settings(self) -> dict:
+        """What the multipliers it lends depend on: its solutions (a hash) and neighbours."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for a in (self.P, self.Z, self.goals):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return {"solutions": len(self.P), "hash": h.hexdigest()[:16],
+                "neighbours": self.neighbours}
+
+    def near(self, states) -> np.ndarray:
+        """(n, neighbours) indices of each state's nearest training states, nearest first."""
+        Q = (np.atleast_2d(np.asarray(states, float)) - self._lo) / self._scale
+        return self._tree.query(Q, k=self.neighbours)[1].reshape(len(Q), self.neighbours)
+
+    def fill(self, states=None, progress=None) -> int:
+        """Computes the multipliers the plans of ``states`` can ask for (None: every training
+        solution's) ahead of time; returns how many solutions lend multipliers.
+        ``progress(k)``: k solutions done."""
+        todo = (np.arange(len(self.P)) if states is None
+                else np.unique(self.near(states)))
+        for k, i in enumerate(todo):
+            self._of(int(i))
+            if progress is not None:
+                progress(k + 1)
+        return sum(v is not None for v in self._lam.values())
+
+    def multipliers(self, x0, z) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(lam_x, lam_g)`` for polishing the guess ``z`` from ``x0``, or None when none of
+        the nearby solutions lends any."""
+        near = self.near(x0)[0]
+        for i in near[np.argsort(np.sum((self.Z[near] - z) ** 2, axis=1), kind="stable")]:
+            lam = self._of(int(i))
+            if lam is not None:
+                return lam
+        return None
+
+    def _of(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
+        if i not in self._lam:
+            r = self._tr.polish(self.P[i], int(self.goals[i]), self.Z[i])
+            self._lam[i] = (r.lam_x, r.lam_g) if r.converged else None
+        return self._lam[i]
+
+
 class Planner:
     """Plans of ``system`` from ``model``'s guesses (see the module docstring).
 
@@ -68,11 +171,14 @@ class Planner:
             guesses get (the rest of the plan keeps the polish's cap): away from the training
             states a guess can take hundreds of iterations and rarely beats the rest of the
             plan, and a re-solve later than its replanning period is of no use online.
+        memory: a ``MultiplierMemory`` of this system: each of the model's guesses starts
+            from a nearby training optimum's multipliers (IPOPT only).
     """
 
     def __init__(self, system: System, model, *, candidates: int = 1,
                  min_probability: float = 0.0, solver: str = "ipopt", codegen: bool = True,
-                 cold_fallback: bool = True, replan_iterations: int = 50):
+                 cold_fallback: bool = True, replan_iterations: int = 50,
+                 memory: MultiplierMemory | None = None):
         from optimal_control.ocp import SOLVERS, Transcription, compile_library
 
         if model is not None:
@@ -88,6 +194,20 @@ class Planner:
         if not (isinstance(replan_iterations, int | np.integer) and replan_iterations >= 1):
             raise TrajmoeError(f"replan_iterations must be a whole number >= 1, got "
                                f"{replan_iterations!r}")
+        if memory is not None:
+            if not isinstance(memory, MultiplierMemory):
+                raise TrajmoeError(f"memory must be a MultiplierMemory, got "
+                                   f"{type(memory).__name__}")
+            if memory.system.name != system.name:
+                raise TrajmoeError(f"the memory holds optima of {memory.system.name}, not of "
+                                   f"{system.name}")
+            if memory.system.settings_hash() != system.settings_hash():
+                raise TrajmoeError(f"the memory holds optima of {system.name} with other "
+                                   "settings (another variant of its model?)")
+            if solver != "ipopt":
+                raise TrajmoeError("a multiplier memory needs solver='ipopt' (FATROP takes no "
+                                   "multipliers)")
+        self.memory = memory
         self.replan_iterations = int(replan_iterations)
         self.system, self.model, self.candidates = system, model, int(candidates)
         self.min_probability = float(min_probability)
@@ -134,7 +254,7 @@ class Planner:
         t0 = time.perf_counter()
         x0 = self.check_states(x0)[0]
         experts, Z = self.guesses(x0[None])
-        return self._polish(x0, experts[0], Z[0], t0)
+        return self._polish(x0, experts[0], Z[0], t0, lams=self._multipliers(x0, Z[0]))
 
     def plan_batch(self, states, *, workers: int = 1, progress=None) -> list[Plan]:
         """The plans of ``states`` (n, nx), the model's guesses in one batch; ``workers``
@@ -148,14 +268,19 @@ class Planner:
         if spec is None:
             out = []
             for i, x0 in enumerate(states):
-                out.append(self._polish(x0, experts[i], Z[i], time.perf_counter()))
+                t0 = time.perf_counter()
+                out.append(self._polish(x0, experts[i], Z[i], t0,
+                                        lams=self._multipliers(x0, Z[i])))
                 if progress is not None:
                     progress(i + 1)
             return out
         from optimal_control.backends import LocalBackend
 
+        # the memory's look-ups (and the polishes that fill it) run here, the solves there
+        lams = [self._multipliers(x0, Z[i]) for i, x0 in enumerate(states)]
         chunks = np.array_split(np.arange(len(states)), min(len(states), 4 * workers))
-        tasks = ((spec, idx, states[idx], experts[idx], Z[idx]) for idx in chunks)
+        tasks = ((spec, idx, states[idx], experts[idx], Z[idx], [lams[i] for i in idx])
+                 for idx in chunks)
         out, done = [None] * len(states), 0
         with LocalBackend(workers) as backend:
             for idx, plans in backend.imap_unordered(_polish_chunk, tasks):
@@ -192,20 +317,28 @@ class Planner:
         experts = np.concatenate([np.full((len(states), 1), -1), experts], axis=1)
         Z = np.concatenate([warm[:, None], Z], axis=1)
         share = (time.perf_counter() - t0) / len(states)  # the model's batch, per state
-        return [self._polish(x0, experts[i], Z[i], time.perf_counter() - share, cold=False,
-                             guess_iterations=self.replan_iterations)
-                for i, x0 in enumerate(states)]
+        out = []
+        for i, x0 in enumerate(states):
+            t1 = time.perf_counter() - share
+            lams = self._multipliers(x0, Z[i][1:])
+            out.append(self._polish(x0, experts[i], Z[i], t1, cold=False,
+                                    guess_iterations=self.replan_iterations,
+                                    lams=None if lams is None else [None, *lams]))
+        return out
 
     def settings(self) -> dict:
         """What its plans depend on: the model (its class and saved metadata), the candidates
         and the solver."""
         meta = getattr(self.model, "metadata_", {})
         drop = ("fit_seconds", "dataset_dir")  # neither changes the model
-        return {"model": "none" if self.model is None else type(self.model).__name__,
-                "model_metadata": {k: meta[k] for k in sorted(meta) if k not in drop},
-                "candidates": self.candidates, "min_probability": self.min_probability,
-                "cold_fallback": self.cold_fallback, "solver": self.solver,
-                "replan_iterations": self.replan_iterations}
+        out = {"model": "none" if self.model is None else type(self.model).__name__,
+               "model_metadata": {k: meta[k] for k in sorted(meta) if k not in drop},
+               "candidates": self.candidates, "min_probability": self.min_probability,
+               "cold_fallback": self.cold_fallback, "solver": self.solver,
+               "replan_iterations": self.replan_iterations}
+        if self.memory is not None:  # absent otherwise: the keys of earlier plans still hold
+            out["memory"] = self.memory.settings()
+        return out
 
     # -----------------------------------------------------------------------------------------
     def check_states(self, states) -> np.ndarray:
@@ -218,17 +351,25 @@ class Planner:
             raise TrajmoeError("states must be finite")
         return X
 
+    def _multipliers(self, x0, Z) -> list | None:
+        """The memory's multipliers for each guess of ``Z`` (k, m) (None where it lends none
+        or the guess is missing); None without a memory."""
+        if self.memory is None:
+            return None
+        return [self.memory.multipliers(x0, z) if np.isfinite(z).all() else None for z in Z]
+
     def _polish(self, x0, experts, Z, t0: float, cold: bool = True,
-                guess_iterations: int | None = None) -> Plan:
-        """The best converged polish of the guesses ``Z`` (k, m) from ``x0``; with
-        ``guess_iterations``, ``Z[0]`` is the rest of a plan and the others (the model's) get
-        that many iterations."""
+                guess_iterations: int | None = None, lams=None) -> Plan:
+        """The best converged polish of the guesses ``Z`` (k, m) from ``x0``, each from its
+        multipliers in ``lams`` (None: zeros); with ``guess_iterations``, ``Z[0]`` is the rest
+        of a plan and the others (the model's) get that many iterations."""
         tr, best, total = self.transcription, None, 0
         for rank, z in enumerate(Z):
             if not np.isfinite(z).all():
                 continue
             goal = int(nearest_goal_labels(self.system, z[None])[0])
-            r = tr.polish(x0, goal, z, max_iter=guess_iterations if rank > 0 else None)
+            lam = lams[rank] if lams is not None and lams[rank] is not None else ()
+            r = tr.polish(x0, goal, z, guess_iterations if rank > 0 else None, *lam)
             total += r.iterations
             if r.converged and (best is None or r.cost < best[0].cost):
                 best = (r, goal, rank, int(experts[rank]))
@@ -255,7 +396,7 @@ _WORKER_PLANNERS: dict[tuple, Planner] = {}
 def _polish_chunk(task) -> tuple[np.ndarray, list[Plan]]:
     """A worker's share of ``Planner.plan_batch``: its states polished from their guesses by a
     model-free planner built once per process."""
-    spec, idx, states, experts, Z = task
+    spec, idx, states, experts, Z, lams = task
     planner = _WORKER_PLANNERS.get(spec)
     if planner is None:
         from optimal_control.registry import get_system
@@ -263,5 +404,5 @@ def _polish_chunk(task) -> tuple[np.ndarray, list[Plan]]:
         name, _, solver, codegen, cold_fallback = spec
         planner = _WORKER_PLANNERS[spec] = Planner(get_system(name), None, solver=solver,
                                                    codegen=codegen, cold_fallback=cold_fallback)
-    return idx, [planner._polish(x0, experts[i], Z[i], time.perf_counter())
+    return idx, [planner._polish(x0, experts[i], Z[i], time.perf_counter(), lams=lams[i])
                  for i, x0 in enumerate(states)]

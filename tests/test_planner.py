@@ -6,7 +6,7 @@ import pytest
 from optimal_control import get_system
 from optimal_control.errors import TrajmoeError
 from optimal_control.ocp import Transcription
-from optimal_control.planner import Planner
+from optimal_control.planner import MultiplierMemory, Planner
 
 
 class Guesses:
@@ -138,6 +138,73 @@ def test_a_batch_on_two_worker_processes_plans_as_one_does(pendulum):
     assert [p.candidate for p in two] == [p.candidate for p in one] and done[-1] == 6
     with pytest.raises(TrajmoeError, match="workers must be a whole number >= 1"):
         planner.plan_batch(states, workers=0)
+
+
+class NearestSolution:
+    """A stand-in model (an SNN's interface) whose guess is the solution of the nearest of
+    the given training states: a nearest-neighbour warm start."""
+
+    def __init__(self, system, P, Z):
+        self.P, self.Z = P, Z
+        self.n_features_in_, self.n_outputs_ = system.nx, system.trajectory_dim
+        self.metadata_ = {"system": system.name}
+
+    def predict(self, X):
+        d = ((np.atleast_2d(X)[:, None] - self.P[None]) ** 2).sum(-1)
+        return self.Z[d.argmin(axis=1)]
+
+
+@pytest.fixture(scope="module")
+def pendulum_optima(pendulum):
+    """12 training states of the pendulum with their global optima (the cheaper goal)."""
+    system = pendulum[0]
+    tr = Transcription(system)
+    P = np.random.default_rng(4).uniform(-1.5, 1.5, (12, 2))
+    sols = [[tr.solve_cold(x, g, "default") for g in range(2)] for x in P]
+    goals = np.array([int(np.argmin([r.cost for r in s])) for s in sols])
+    assert all(s[g].converged for s, g in zip(sols, goals, strict=True))
+    return P, np.array([s[g].z for s, g in zip(sols, goals, strict=True)]), goals
+
+
+def test_a_multiplier_memory_takes_the_plans_to_the_same_optima_in_fewer_iterations(
+        pendulum, pendulum_optima):
+    system = pendulum[0]
+    P, Z, goals = pendulum_optima
+    memory = MultiplierMemory(system, P, Z, goals, neighbours=3)
+    model = NearestSolution(system, P, Z)
+    states = P[:8] + 0.04
+    plain = Planner(system, model).plan_batch(states)
+    lent = Planner(system, model, memory=memory).plan_batch(states)
+    for a, b in zip(plain, lent, strict=True):
+        assert a.converged and b.converged and not b.cold
+        assert b.cost == pytest.approx(a.cost, rel=1e-6)
+    assert (sum(p.total_iterations for p in lent)
+            < sum(p.total_iterations for p in plain)), ([p.iterations for p in lent],
+                                                          [p.iterations for p in plain])
+    # the look-ups polished only the solutions they needed, once each
+    assert 0 < len(memory._lam) < len(memory) and memory.fill() == len(memory)
+    # on worker processes: the same plans
+    two = Planner(system, model, memory=memory).plan_batch(states, workers=2)
+    assert [p.cost for p in two] == pytest.approx([p.cost for p in lent], rel=1e-9)
+    assert [p.iterations for p in two] == [p.iterations for p in lent]
+
+
+def test_a_multiplier_memory_is_refused_in_one_line_where_it_cannot_serve(
+        pendulum, pendulum_optima):
+    system = pendulum[0]
+    P, Z, goals = pendulum_optima
+    memory = MultiplierMemory(system, P, Z, goals)
+    model = NearestSolution(system, P, Z)
+    with pytest.raises(TrajmoeError, match="needs solver='ipopt'"):
+        Planner(system, model, memory=memory, solver="fatrop")
+    with pytest.raises(TrajmoeError, match="the memory holds optima of pendulum, not of vehicle"):
+        Planner(get_system("vehicle"), None, memory=memory)
+    with pytest.raises(TrajmoeError, match="memory must be a MultiplierMemory"):
+        Planner(system, model, memory=(P, Z))
+    with pytest.raises(TrajmoeError, match=r"needs \(12, \d+\) solutions and 12 goals"):
+        MultiplierMemory(system, P, Z[:, :-1], goals)
+    with pytest.raises(TrajmoeError, match="converged solutions only"):
+        MultiplierMemory(system, P, np.where(np.arange(len(P))[:, None] == 3, np.nan, Z), goals)
 
 
 def test_a_re_solve_gives_the_models_guesses_at_most_replan_iterations(pendulum):
