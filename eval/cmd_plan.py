@@ -34,6 +34,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "[0: polish every candidate]")
     p.add_argument("--solver", choices=("ipopt", "fatrop"), default="ipopt",
                    help="the NLP solver: IPOPT, or FATROP (stage-wise Riccati) [ipopt]")
+    p.add_argument("--memory", type=Path, metavar="DIR",
+                   help="a training set of the model's system: each guess is polished from the "
+                   "multipliers of a nearby training optimum (each computed once, first; IPOPT "
+                   "only)")
     p.add_argument("--workers", type=int, default=1,
                    help="processes polishing the plans (the model is queried once) [1]")
     p.add_argument("--out", type=Path, metavar="FILE.npz",
@@ -76,12 +80,23 @@ def cmd_plan(args) -> int:
         args_.writable_file(args.out, "--out")
     if args.workers < 1:
         raise TrajmoeError(f"--workers must be >= 1, got {args.workers}")
+    memory = None
+    if args.memory is not None:
+        from optimal_control.dataset import load_dataset
+        from optimal_control.planner import MultiplierMemory
+
+        memory = MultiplierMemory.from_dataset(load_dataset(args.memory),
+                                               codegen=not args.no_codegen)
     planner = Planner(system, model, candidates=args.candidates,
                       min_probability=args.min_probability, solver=args.solver,
-                      codegen=not args.no_codegen)
+                      codegen=not args.no_codegen, memory=memory)
     states = planner.check_states(states)
     from tqdm import tqdm
 
+    if memory is not None:
+        with tqdm(total=len(np.unique(memory.near(states))), desc="multiplier memory",
+                  unit="solution") as bar:
+            memory.fill(states, progress=lambda k: bar.update(k - bar.n))
     bar = tqdm(total=len(states), desc="planning", unit="state")
     try:
         plans = planner.plan_batch(states, workers=args.workers,
@@ -93,6 +108,7 @@ def cmd_plan(args) -> int:
     summary = {
         "system": system.name, "model": str(args.model), "candidates": args.candidates,
         "solver": args.solver, "workers": args.workers,
+        "memory": None if args.memory is None else str(args.memory),
         "n": len(plans), "converged": int(sum(p.converged for p in plans)),
         "cold_fallbacks": int(sum(p.cold for p in plans)),
         "median_ms": float(np.median(seconds) * 1e3) if len(plans) else None,

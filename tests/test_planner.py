@@ -1,5 +1,7 @@
 """The Planner: a model's guesses polished by the system's NLP (real IPOPT solves)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -271,10 +273,25 @@ def test_cli_plan_writes_the_plans_and_refuses_bad_input_in_one_line(tmp_path, c
     assert ok.returncode == 0, ok.stderr
     with np.load(out) as f:
         assert f["z"].shape == (3, system.trajectory_dim) and f["converged"].all()
+    # with a memory of a (tiny) training set: the same optima in fewer iterations
+    from optimal_control import generate_dataset
+
+    generate_dataset("pendulum", str(tmp_path / "train"), n=12, progress=False)
+    lent = cli("plan", "--model", tmp_path / "snn", "--states", tmp_path / "states.npy",
+               "--memory", tmp_path / "train", "--out", tmp_path / "lent.npz", "--no-codegen",
+               "--json")
+    assert lent.returncode == 0, lent.stderr
+    plain, lent = json.loads(ok.stdout), json.loads(lent.stdout)
+    assert lent["memory"] == str(tmp_path / "train") and lent["converged"] == 3
+    assert lent["median_iterations"] < plain["median_iterations"], (lent, plain)
+    with np.load(out) as a, np.load(tmp_path / "lent.npz") as b:
+        np.testing.assert_allclose(b["cost"], a["cost"], rtol=1e-6)
     for flags, message in (
         (("--candidates", "0"), "candidates must be a whole number in [1, 1]"),
         (("--workers", "0"), "--workers must be >= 1, got 0"),
         (("--states", tmp_path / "wide.npy"), "a state of pendulum has 2 entries"),
+        (("--memory", tmp_path / "train", "--solver", "fatrop"), "needs solver='ipopt'"),
+        (("--memory", tmp_path), "manifest"),
     ):
         np.save(tmp_path / "wide.npy", np.zeros((2, 3)))
         args = ["plan", "--model", tmp_path / "snn", *flags]
