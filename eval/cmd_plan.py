@@ -36,8 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the NLP solver: IPOPT, or FATROP (stage-wise Riccati) [ipopt]")
     p.add_argument("--memory", type=Path, metavar="DIR",
                    help="a training set of the model's system: each guess is polished from the "
-                   "multipliers of a nearby training optimum (each computed once, first; IPOPT "
-                   "only)")
+                   "multipliers of a nearby training optimum (each computed once, first, on the "
+                   "--workers; IPOPT only)")
     p.add_argument("--workers", type=int, default=1,
                    help="processes polishing the plans (the model is queried once) [1]")
     p.add_argument("--out", type=Path, metavar="FILE.npz",
@@ -96,7 +96,7 @@ def cmd_plan(args) -> int:
     if memory is not None:
         with tqdm(total=len(np.unique(memory.near(states))), desc="multiplier memory",
                   unit="solution") as bar:
-            memory.fill(states, progress=lambda k: bar.update(k - bar.n))
+            memory.fill(states, workers=args.workers, progress=lambda k: bar.update(k - bar.n))
     bar = tqdm(total=len(states), desc="planning", unit="state")
     try:
         plans = planner.plan_batch(states, workers=args.workers,

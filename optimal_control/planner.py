@@ -95,6 +95,7 @@ class MultiplierMemory:
         lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
         self._lo, self._scale = lo, np.where(hi > lo, hi - lo, 1.0)
         self._tree = cKDTree((P - lo) / self._scale)
+        self._codegen = bool(codegen)
         self._tr = Transcription(system, library=compile_library(system) if codegen else None)
         self._lam: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
 
@@ -123,16 +124,34 @@ class MultiplierMemory:
         Q = (np.atleast_2d(np.asarray(states, float)) - self._lo) / self._scale
         return self._tree.query(Q, k=self.neighbours)[1].reshape(len(Q), self.neighbours)
 
-    def fill(self, states=None, progress=None) -> int:
+    def fill(self, states=None, *, workers: int = 1, progress=None) -> int:
         """Computes the multipliers the plans of ``states`` can ask for (None: every training
-        solution's) ahead of time; returns how many solutions lend multipliers.
-        ``progress(k)``: k solutions done."""
-        todo = (np.arange(len(self.P)) if states is None
-                else np.unique(self.near(states)))
-        for k, i in enumerate(todo):
-            self._of(int(i))
-            if progress is not None:
-                progress(k + 1)
+        solution's) ahead of time, on ``workers`` processes (a system that worker processes
+        cannot rebuild by its registered name: here); returns how many solutions lend
+        multipliers. ``progress(k)``: k solutions done."""
+        if not (isinstance(workers, int | np.integer) and workers >= 1):
+            raise TrajmoeError(f"workers must be a whole number >= 1, got {workers!r}")
+        todo = [int(i) for i in (np.arange(len(self.P)) if states is None
+                                 else np.unique(self.near(states))) if int(i) not in self._lam]
+        spec = _rebuild_spec(self.system) if workers > 1 and len(todo) > 1 else None
+        if spec is None:
+            for k, i in enumerate(todo):
+                self._of(i)
+                if progress is not None:
+                    progress(k + 1)
+        else:
+            from optimal_control.backends import LocalBackend
+
+            chunks = np.array_split(np.array(todo), min(len(todo), 8 * workers))
+            tasks = (((*spec, self._codegen), idx, self.P[idx], self.Z[idx], self.goals[idx])
+                     for idx in chunks)
+            done = 0
+            with LocalBackend(workers) as backend:
+                for idx, lams in backend.imap_unordered(_polish_solutions, tasks):
+                    self._lam.update(zip(idx.tolist(), lams, strict=True))
+                    done += len(idx)
+                    if progress is not None:
+                        progress(done)
         return sum(v is not None for v in self._lam.values())
 
     def multipliers(self, x0, z) -> tuple[np.ndarray, np.ndarray] | None:
@@ -147,9 +166,27 @@ class MultiplierMemory:
 
     def _of(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
         if i not in self._lam:
-            r = self._tr.polish(self.P[i], int(self.goals[i]), self.Z[i])
-            self._lam[i] = (r.lam_x, r.lam_g) if r.converged else None
+            self._lam[i] = _multipliers_at(self._tr, self.P[i], self.goals[i], self.Z[i])
         return self._lam[i]
+
+
+def _multipliers_at(tr, x0, goal, z) -> tuple[np.ndarray, np.ndarray] | None:
+    """IPOPT's multipliers at the optimum ``z``: the polish from itself (None: it failed)."""
+    r = tr.polish(x0, int(goal), z)
+    return (r.lam_x, r.lam_g) if r.converged else None
+
+
+def _rebuild_spec(system: System) -> tuple | None:
+    """What a worker process rebuilds ``system`` from (its registered name, and its settings'
+    hash to check it is the same system); None when the registry's is another."""
+    from optimal_control.registry import get_system
+
+    try:
+        if get_system(system.name).settings_hash() != system.settings_hash():
+            return None
+    except TrajmoeError:
+        return None
+    return system.name, system.settings_hash()
 
 
 class Planner:
@@ -276,7 +313,8 @@ class Planner:
             return out
         from optimal_control.backends import LocalBackend
 
-        # the memory's look-ups (and the polishes that fill it) run here, the solves there
+        if self.memory is not None:  # the multipliers the look-ups need, on the workers too
+            self.memory.fill(states, workers=workers)
         lams = [self._multipliers(x0, Z[i]) for i, x0 in enumerate(states)]
         chunks = np.array_split(np.arange(len(states)), min(len(states), 4 * workers))
         tasks = ((spec, idx, states[idx], experts[idx], Z[idx], [lams[i] for i in idx])
@@ -295,15 +333,8 @@ class Planner:
         """What a worker process rebuilds this planner's solver from: the system's spec (its
         name, checked to rebuild the same system) and the solver's settings; None when the
         system is not registered as it is."""
-        from optimal_control.registry import get_system
-
-        try:
-            if get_system(self.system.name).settings_hash() != self.system.settings_hash():
-                return None
-        except TrajmoeError:
-            return None
-        return (self.system.name, self.system.settings_hash(), self.solver, self.codegen,
-                self.cold_fallback)
+        spec = _rebuild_spec(self.system)
+        return None if spec is None else (*spec, self.solver, self.codegen, self.cold_fallback)
 
     def replan(self, states, warm) -> list[Plan]:
         """Re-solves from ``states`` (n, nx) of rollouts under way: each from ``warm`` (n, m),
@@ -406,3 +437,21 @@ def _polish_chunk(task) -> tuple[np.ndarray, list[Plan]]:
                                                    codegen=codegen, cold_fallback=cold_fallback)
     return idx, [planner._polish(x0, experts[i], Z[i], time.perf_counter(), lams=lams[i])
                  for i, x0 in enumerate(states)]
+
+
+_WORKER_TRANSCRIPTIONS: dict[tuple, object] = {}
+
+
+def _polish_solutions(task) -> tuple[np.ndarray, list]:
+    """A worker's share of ``MultiplierMemory.fill``: the multipliers at its training optima,
+    from the system's NLP built once per process."""
+    spec, idx, P, Z, goals = task
+    tr = _WORKER_TRANSCRIPTIONS.get(spec)
+    if tr is None:
+        from optimal_control.ocp import Transcription, compile_library
+        from optimal_control.registry import get_system
+
+        system = get_system(spec[0])
+        tr = _WORKER_TRANSCRIPTIONS[spec] = Transcription(
+            system, library=compile_library(system) if spec[2] else None)
+    return idx, [_multipliers_at(tr, P[i], goals[i], Z[i]) for i in range(len(idx))]

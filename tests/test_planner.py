@@ -185,10 +185,16 @@ def test_a_multiplier_memory_takes_the_plans_to_the_same_optima_in_fewer_iterati
                                                           [p.iterations for p in plain])
     # the look-ups polished only the solutions they needed, once each
     assert 0 < len(memory._lam) < len(memory) and memory.fill() == len(memory)
-    # on worker processes: the same plans
-    two = Planner(system, model, memory=memory).plan_batch(states, workers=2)
+    # on worker processes: the same multipliers, the same plans
+    fresh = MultiplierMemory(system, P, Z, goals, neighbours=3)
+    two = Planner(system, model, memory=fresh).plan_batch(states, workers=2)
+    assert sorted(fresh._lam) == sorted(np.unique(fresh.near(states)).tolist())
+    for i, lam in fresh._lam.items():
+        np.testing.assert_array_equal(lam[0], memory._lam[i][0])
     assert [p.cost for p in two] == pytest.approx([p.cost for p in lent], rel=1e-9)
     assert [p.iterations for p in two] == [p.iterations for p in lent]
+    with pytest.raises(TrajmoeError, match="workers must be a whole number >= 1"):
+        fresh.fill(workers=0)
 
 
 def test_a_multiplier_memory_is_refused_in_one_line_where_it_cannot_serve(
