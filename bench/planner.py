@@ -137,7 +137,7 @@ def main(argv=None) -> int:
     memory_rows = f"{args.moe} top-{k_top}, p >= {args.min_probability:g}"
     memory = MultiplierMemory.from_dataset(train)
     t0 = time.perf_counter()
-    with tqdm(total=len(np.unique(memory.near(states))), desc="multiplier memory",
+    with tqdm(total=len(memory.needed(states)), desc="multiplier memory",
               unit="solution", leave=False) as bar:
         lent = memory.fill(states, progress=lambda k: bar.update(k - bar.n))
     print(f"multiplier memory: {lent} of {bar.n} training solutions, "

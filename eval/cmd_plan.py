@@ -94,7 +94,7 @@ def cmd_plan(args) -> int:
     from tqdm import tqdm
 
     if memory is not None:
-        with tqdm(total=len(np.unique(memory.near(states))), desc="multiplier memory",
+        with tqdm(total=len(memory.needed(states)), desc="multiplier memory",
                   unit="solution") as bar:
             memory.fill(states, workers=args.workers, progress=lambda k: bar.update(k - bar.n))
     bar = tqdm(total=len(states), desc="planning", unit="state")

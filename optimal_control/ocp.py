@@ -69,8 +69,9 @@ POLISH_OPTIONS = {**WARM_OPTIONS, "ipopt.mu_init": 1e-9, "ipopt.mu_strategy": "a
 
 #: A polish that starts from a nearby optimum's multipliers (``MultiplierMemory``): those steps
 #: are no longer short, so the monotone barrier from 1e-9 takes fewer iterations than the
-#: adaptive one, and IPOPT stops at a scaled KKT error of 1e-4 (the quadrotor's MoE guesses, 800
-#: validation states: 4 iterations against 6 at 1e-8, the same costs within 0.1 %).
+#: adaptive one, and IPOPT stops at a scaled KKT error of 1e-4 (the quadrotor's MoE guesses, 600
+#: validation states outside the planner benchmark's: 4 iterations against 6 at 1e-8, the same
+#: costs within 0.1 %; the constraints then hold to IPOPT's constr_viol_tol, 1e-4).
 MULTIPLIER_POLISH_OPTIONS = {**POLISH_OPTIONS, "ipopt.mu_strategy": "monotone",
                              "ipopt.tol": 1e-4}
 
@@ -181,7 +182,7 @@ class Transcription:
         extra = {**system.ocp.ipopt_options, **(options or {})}
         self.nlp = nlp
         self._extra = extra
-        self._polish = {}  # polish solvers by iteration cap
+        self._polish = {}  # polish solvers by (iteration cap, multipliers given)
         self._rollout = None
         self.library = library
         try:
@@ -258,7 +259,9 @@ class Transcription:
         ``lam_x``, ``lam_g`` (a nearby solution's: ``MULTIPLIER_POLISH_OPTIONS``), stopped
         after ``max_iter`` iterations (None: the polish's cap, 300)."""
         cap = POLISH_OPTIONS["ipopt.max_iter"] if max_iter is None else int(max_iter)
-        lent = lam_x is not None or lam_g is not None
+        if (lam_x is None) != (lam_g is None):
+            raise ValueError("a polish takes both multipliers, lam_x and lam_g, or neither")
+        lent = lam_x is not None
         if (cap, lent) not in self._polish:
             options = MULTIPLIER_POLISH_OPTIONS if lent else POLISH_OPTIONS
             self._polish[cap, lent] = self.nlpsol("polish", {**options, "ipopt.max_iter": cap})

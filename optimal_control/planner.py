@@ -60,7 +60,7 @@ class MultiplierMemory:
     training solution nearest to ``z`` among the solutions of ``x0``'s ``neighbours`` nearest
     training states (states scaled by the system's sampling box, as the generator's neighbour
     sweeps are). A dataset keeps no multipliers, so each is that solution polished from itself
-    (IPOPT at that optimum; ~13 ms a solution on the quadrotor), the first time it is asked for
+    (IPOPT at that optimum; ~15 ms a solution on the quadrotor), the first time it is asked for
     or ahead of time with ``fill(states)``; a solution whose polish fails lends none.
 
     Args:
@@ -74,11 +74,12 @@ class MultiplierMemory:
                  codegen: bool = True):
         from scipy.spatial import cKDTree
 
-        from optimal_control.ocp import Transcription, compile_library
-
         P, Z = np.asarray(states, float), np.asarray(solutions, float)
         goals = np.asarray(goals, dtype=np.int64)
-        if P.ndim != 2 or P.shape[1] != system.nx or len(P) == 0:
+        if len(P) == 0:
+            raise TrajmoeError(f"a memory of {system.name} needs at least one converged "
+                               "solution, got none")
+        if P.ndim != 2 or P.shape[1] != system.nx:
             raise TrajmoeError(f"a memory of {system.name} needs states of {system.nx} entries, "
                                f"got shape {P.shape}")
         if Z.shape != (len(P), system.trajectory_dim) or goals.shape != (len(P),):
@@ -95,8 +96,7 @@ class MultiplierMemory:
         lo, hi = np.asarray(system.sampling.lower), np.asarray(system.sampling.upper)
         self._lo, self._scale = lo, np.where(hi > lo, hi - lo, 1.0)
         self._tree = cKDTree((P - lo) / self._scale)
-        self._codegen = bool(codegen)
-        self._tr = Transcription(system, library=compile_library(system) if codegen else None)
+        self._codegen, self._tr, self._hash = bool(codegen), None, None  # both made when needed
         self._lam: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
 
     @classmethod
@@ -111,13 +111,18 @@ class MultiplierMemory:
 
     def settings(self) -> dict:
         """What the multipliers it lends depend on: its solutions (a hash) and neighbours."""
-        import hashlib
+        if self._hash is None:
+            import hashlib
 
-        h = hashlib.sha256()
-        for a in (self.P, self.Z, self.goals):
-            h.update(np.ascontiguousarray(a).tobytes())
-        return {"solutions": len(self.P), "hash": h.hexdigest()[:16],
-                "neighbours": self.neighbours}
+            h = hashlib.sha256()
+            for a in (self.P, self.Z, self.goals):
+                h.update(np.ascontiguousarray(a).tobytes())
+            self._hash = h.hexdigest()[:16]
+        return {"solutions": len(self.P), "hash": self._hash, "neighbours": self.neighbours}
+
+    def needed(self, states) -> np.ndarray:
+        """The training solutions whose multipliers the plans of ``states`` can ask for."""
+        return np.unique(self.near(states))
 
     def near(self, states) -> np.ndarray:
         """(n, neighbours) indices of each state's nearest training states, nearest first."""
@@ -127,12 +132,12 @@ class MultiplierMemory:
     def fill(self, states=None, *, workers: int = 1, progress=None) -> int:
         """Computes the multipliers the plans of ``states`` can ask for (None: every training
         solution's) ahead of time, on ``workers`` processes (a system that worker processes
-        cannot rebuild by its registered name: here); returns how many solutions lend
-        multipliers. ``progress(k)``: k solutions done."""
+        cannot rebuild by its registered name: here); returns how many of the memory's
+        solutions lend multipliers so far. ``progress(k)``: k solutions done."""
         if not (isinstance(workers, int | np.integer) and workers >= 1):
             raise TrajmoeError(f"workers must be a whole number >= 1, got {workers!r}")
         todo = [int(i) for i in (np.arange(len(self.P)) if states is None
-                                 else np.unique(self.near(states))) if int(i) not in self._lam]
+                                 else self.needed(states)) if int(i) not in self._lam]
         spec = _rebuild_spec(self.system) if workers > 1 and len(todo) > 1 else None
         if spec is None:
             for k, i in enumerate(todo):
@@ -166,6 +171,11 @@ class MultiplierMemory:
 
     def _of(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
         if i not in self._lam:
+            if self._tr is None:
+                from optimal_control.ocp import Transcription, compile_library
+
+                self._tr = Transcription(self.system, library=compile_library(self.system)
+                                         if self._codegen else None)
             self._lam[i] = _multipliers_at(self._tr, self.P[i], self.goals[i], self.Z[i])
         return self._lam[i]
 
@@ -287,7 +297,8 @@ class Planner:
         return experts, Z
 
     def plan(self, x0) -> Plan:
-        """The plan of one state ``x0`` (nx,)."""
+        """The plan of one state ``x0`` (nx,); its ``seconds`` include the polishes that fill
+        a memory with the multipliers it asks for the first time."""
         t0 = time.perf_counter()
         x0 = self.check_states(x0)[0]
         experts, Z = self.guesses(x0[None])
@@ -296,11 +307,15 @@ class Planner:
     def plan_batch(self, states, *, workers: int = 1, progress=None) -> list[Plan]:
         """The plans of ``states`` (n, nx), the model's guesses in one batch; ``workers``
         processes polish them (1, or a system that worker processes cannot rebuild by its
-        registered name: one after another, here); ``progress(k)``: k plans done."""
+        registered name: one after another, here), after filling a memory with the
+        multipliers they need (``MultiplierMemory.fill``, not in the plans' ``seconds``);
+        ``progress(k)``: k plans done."""
         states = self.check_states(states)
         if not (isinstance(workers, int | np.integer) and workers >= 1):
             raise TrajmoeError(f"workers must be a whole number >= 1, got {workers!r}")
         experts, Z = self.guesses(states)
+        if self.memory is not None:  # the multipliers the look-ups need, ahead of the timing
+            self.memory.fill(states, workers=workers)
         spec = self._worker_spec() if workers > 1 and len(states) > 1 else None
         if spec is None:
             out = []
@@ -313,8 +328,6 @@ class Planner:
             return out
         from optimal_control.backends import LocalBackend
 
-        if self.memory is not None:  # the multipliers the look-ups need, on the workers too
-            self.memory.fill(states, workers=workers)
         lams = [self._multipliers(x0, Z[i]) for i, x0 in enumerate(states)]
         chunks = np.array_split(np.arange(len(states)), min(len(states), 4 * workers))
         tasks = ((spec, idx, states[idx], experts[idx], Z[idx], [lams[i] for i in idx])
@@ -339,8 +352,9 @@ class Planner:
     def replan(self, states, warm) -> list[Plan]:
         """Re-solves from ``states`` (n, nx) of rollouts under way: each from ``warm`` (n, m),
         the rest of the plan it follows (candidate 0), and from the model's guesses (candidates
-        1 … k, at most ``replan_iterations`` solver iterations each); no cold starts (a rollout
-        whose re-solve fails keeps its plan). The replanner of a ``tracking.Tracker``."""
+        1 … k, at most ``replan_iterations`` solver iterations each, from a memory's
+        multipliers; the rest of the plan from zeros); no cold starts (a rollout whose re-solve
+        fails keeps its plan). The replanner of a ``tracking.Tracker``."""
         t0 = time.perf_counter()
         states = self.check_states(states)
         warm = np.asarray(warm, dtype=float).reshape(len(states), -1)
@@ -358,8 +372,8 @@ class Planner:
         return out
 
     def settings(self) -> dict:
-        """What its plans depend on: the model (its class and saved metadata), the candidates
-        and the solver."""
+        """What its plans depend on: the model (its class and saved metadata), the candidates,
+        the solver and a memory's solutions."""
         meta = getattr(self.model, "metadata_", {})
         drop = ("fit_seconds", "dataset_dir")  # neither changes the model
         out = {"model": "none" if self.model is None else type(self.model).__name__,

@@ -189,12 +189,20 @@ def test_a_multiplier_memory_takes_the_plans_to_the_same_optima_in_fewer_iterati
     fresh = MultiplierMemory(system, P, Z, goals, neighbours=3)
     two = Planner(system, model, memory=fresh).plan_batch(states, workers=2)
     assert sorted(fresh._lam) == sorted(np.unique(fresh.near(states)).tolist())
-    for i, lam in fresh._lam.items():
-        np.testing.assert_array_equal(lam[0], memory._lam[i][0])
+    for i, (lam_x, lam_g) in fresh._lam.items():
+        np.testing.assert_array_equal(lam_x, memory._lam[i][0])
+        np.testing.assert_array_equal(lam_g, memory._lam[i][1])
     assert [p.cost for p in two] == pytest.approx([p.cost for p in lent], rel=1e-9)
     assert [p.iterations for p in two] == [p.iterations for p in lent]
     with pytest.raises(TrajmoeError, match="workers must be a whole number >= 1"):
         fresh.fill(workers=0)
+    # re-solving: the rest of the plan (candidate 0) from zeros, the guesses from the memory
+    warm = np.array([p.z for p in plain])
+    again = Planner(system, model, memory=memory).replan(states, warm)
+    alone = Planner(system, model).replan(states, warm)
+    assert [p.cost for p in again] == pytest.approx([p.cost for p in alone], rel=1e-6)
+    assert (sum(p.total_iterations for p in again)
+            < sum(p.total_iterations for p in alone))
 
 
 def test_a_multiplier_memory_is_refused_in_one_line_where_it_cannot_serve(
@@ -211,6 +219,10 @@ def test_a_multiplier_memory_is_refused_in_one_line_where_it_cannot_serve(
         Planner(system, model, memory=(P, Z))
     with pytest.raises(TrajmoeError, match=r"needs \(12, \d+\) solutions and 12 goals"):
         MultiplierMemory(system, P, Z[:, :-1], goals)
+    with pytest.raises(TrajmoeError, match="needs at least one converged solution"):
+        MultiplierMemory(system, P[:0], Z[:0], goals[:0])
+    with pytest.raises(ValueError, match="both multipliers"):
+        Transcription(system).polish(P[0], int(goals[0]), Z[0], lam_x=np.zeros(len(Z[0])))
     with pytest.raises(TrajmoeError, match="converged solutions only"):
         MultiplierMemory(system, P, np.where(np.arange(len(P))[:, None] == 3, np.nan, Z), goals)
 
@@ -289,6 +301,7 @@ def test_cli_plan_writes_the_plans_and_refuses_bad_input_in_one_line(tmp_path, c
     assert lent.returncode == 0, lent.stderr
     plain, lent = json.loads(ok.stdout), json.loads(lent.stdout)
     assert lent["memory"] == str(tmp_path / "train") and lent["converged"] == 3
+    assert lent["cold_fallbacks"] == plain["cold_fallbacks"] == 0
     assert lent["median_iterations"] < plain["median_iterations"], (lent, plain)
     with np.load(out) as a, np.load(tmp_path / "lent.npz") as b:
         np.testing.assert_allclose(b["cost"], a["cost"], rtol=1e-6)
