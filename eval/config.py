@@ -233,6 +233,8 @@ class PlannerSpec:
             cold starts are IPOPT's.
         replan_iterations: In a re-solve, the solver iterations each of the model's guesses
             gets (the rest of the plan keeps the polish's 300).
+        memory: Polish each guess from the multipliers of a nearby optimum of the training
+            set (``optimal_control.planner.MultiplierMemory``; IPOPT only).
     """
 
     id: str
@@ -242,6 +244,7 @@ class PlannerSpec:
     replan_every: float | None = None
     solver: str = "ipopt"
     replan_iterations: int = 50
+    memory: bool = False
 
 
 @dataclass(frozen=True)
@@ -467,6 +470,12 @@ def _planners_section(raw: dict, source: str, model_ids: set[str]) -> tuple[Plan
         if not isinstance(cap, int) or isinstance(cap, bool) or cap < 1:
             raise TrajmoeError(f"{where} ({pid!r}): replan_iterations must be an integer >= 1, "
                                f"got {cap!r}")
+        if not isinstance(spec.memory, bool):
+            raise TrajmoeError(f"{where} ({pid!r}): memory must be true or false, got "
+                               f"{spec.memory!r}")
+        if spec.memory and (mid == ORACLE or spec.solver != "ipopt"):
+            raise TrajmoeError(f"{where} ({pid!r}): memory needs a model's guesses polished by "
+                               "IPOPT (not an oracle row, not FATROP)")
         out.append(spec)
     return tuple(out)
 

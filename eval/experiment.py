@@ -288,17 +288,20 @@ def experiment_rollouts(cfg: ExperimentConfig, out: Path, val, tracker, name: st
             planning.close()
 
 
-def planned_source(spec, system: System, models: dict, exact: np.ndarray) -> Planned:
-    """The ``[[planners]]`` row ``spec`` over its fitted model in ``models``, or over the
-    ``exact`` solutions for an ``"oracle"`` row."""
-    from optimal_control.planner import Planner
+def planned_source(spec, system: System, models: dict, exact: np.ndarray, train) -> Planned:
+    """The ``[[planners]]`` row ``spec`` over its fitted model in ``models`` (with a
+    multiplier memory of the ``train`` dataset when the row asks), or over the ``exact``
+    solutions for an ``"oracle"`` row."""
+    from optimal_control.planner import MultiplierMemory, Planner
 
     if spec.model == ORACLE:
         return Planned(Planner(system, None, solver=spec.solver), spec.replan_every,
                        plans=exact)
+    memory = MultiplierMemory.from_dataset(train) if spec.memory else None
     return Planned(Planner(system, models[spec.model], candidates=spec.candidates,
                            min_probability=spec.min_probability, solver=spec.solver,
-                           replan_iterations=spec.replan_iterations), spec.replan_every)
+                           replan_iterations=spec.replan_iterations, memory=memory),
+                   spec.replan_every)
 
 
 def planner_key(spec, models: dict) -> dict:
@@ -339,6 +342,7 @@ def planner_row(spec, ev: Evaluation, oracle_success: int) -> dict:
         "planner": {"model": spec.model, "candidates": spec.candidates,
                     "min_probability": spec.min_probability,
                     "replan_every": spec.replan_every, "solver": spec.solver,
+                    "memory": spec.memory,
                     "re_solves_per_rollout": float(np.mean(res.replans)),
                     "plan_seconds_per_rollout": float(np.mean(res.plan_seconds)),
                     "plan_ms_per_control_step": float(
@@ -421,7 +425,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
 
     trackers = {}  # the sources tracked by another tracker than the experiment's (replanning)
     for spec in cfg.planners:
-        source = planned_source(spec, system, models, val.Z)
+        source = planned_source(spec, system, models, val.Z, train)
         what = ("the exact solutions" if spec.model == ORACLE
                 else f"polishing {spec.model}'s guesses")
         with clock(f"rollouts {spec.id}", f"planner {spec.id} ({what}" + (

@@ -100,7 +100,8 @@ def planner_lines(rows: list[dict]) -> list[str]:
     for r in planned:
         p = r["planner"]
         every = "—" if p["replan_every"] is None else f"{p['replan_every']:g} s"
-        lines.append(f"| {r['id']} | {p['model']} | {p['candidates']} | {every} | "
+        model = p["model"] + (", multiplier memory" if p.get("memory") else "")
+        lines.append(f"| {r['id']} | {model} | {p['candidates']} | {every} | "
                      f"{p['re_solves_per_rollout']:.1f} | "
                      f"{1e3 * p['plan_seconds_per_rollout']:.1f} | "
                      f"{p['plan_ms_per_control_step']:.2f} | {r['success']}/{r['n']} |")

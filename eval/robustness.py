@@ -132,7 +132,7 @@ def run_robustness(cfg: ExperimentConfig, out: Path, *, quiet: bool = False,
                 nominal[spec.id] = ev.rollouts
                 predicted[spec.id] = (ev.predictions, model.metadata_, None)
         for spec in planners:
-            source = planned_source(spec, system, models, val.Z)
+            source = planned_source(spec, system, models, val.Z, train)
             ev = experiment_rollouts(cfg, out, val, tracker, spec.id, source, val.P,
                                      planner_key(spec, models), quiet=quiet)
             nominal[spec.id] = ev.rollouts

@@ -112,6 +112,10 @@ replan_every = 0.5
 id = "oracle-replan"
 model = "oracle"
 replan_every = 0.5
+[[planners]]
+id = "snn-memory"
+model = "snn"
+memory = true
 [robustness]
 models = ["snn-replan", "oracle-replan"]
 families = ["force_range"]
@@ -135,6 +139,9 @@ def _config(tmp_path, text=TINY):
      "replan_iterations must be an integer >= 1"),
     ('replan_every = 0.5', 'replan_evry = 0.5', "did you mean 'replan_every'"),
     ('models = ["snn-replan",', 'models = ["snn-other",', "no [[models]] row 'snn-other'"),
+    ('memory = true', 'memory = 1', "memory must be true or false"),
+    ('solver = "fatrop"', 'solver = "fatrop"\nmemory = true', "memory needs a model's guesses"),
+    ('model = "oracle"', 'model = "oracle"\nmemory = true', "memory needs a model's guesses"),
 ])
 def test_planner_rows_are_checked_when_loaded(tmp_path, old, new, message):
     from eval.config import ExperimentConfig
@@ -160,7 +167,7 @@ def test_planner_rows_in_an_experiment_and_a_study(tmp_path):
     cfg = ExperimentConfig.load(_config(tmp_path))
     out = tmp_path / "run"
     rows = {r["id"]: r for r in run_experiment(cfg, out, quiet=True).rows}
-    assert list(rows) == ["snn", "snn-polished", "snn-replan", "oracle-replan"]
+    assert list(rows) == ["snn", "snn-polished", "snn-replan", "oracle-replan", "snn-memory"]
     snn, polished, replan = rows["snn"], rows["snn-polished"], rows["snn-replan"]
     # the oracle's row re-solves the exact solutions from the rest of each plan alone
     oracle = rows["oracle-replan"]
@@ -175,8 +182,14 @@ def test_planner_rows_in_an_experiment_and_a_study(tmp_path):
     assert polished["planner"]["re_solves_per_rollout"] == 0
     assert (polished["planner"]["solver"], replan["planner"]["solver"]) == ("fatrop", "ipopt")
     assert replan["planner"]["plan_ms_per_control_step"] > 0
+    # polished from a multiplier memory of the training set: near the optima too
+    memory = rows["snn-memory"]
+    assert memory["planner"]["memory"] and not polished["planner"]["memory"]
+    assert memory["validation_error"] < 0.5 * snn["validation_error"]
+    assert memory["success"] >= snn["success"]
     md = (out / "pendulum.md").read_text()
     assert "## Planners" in md and "| snn-replan | snn | 1 | 0.5 s |" in md
+    assert "| snn-memory | snn, multiplier memory | 1 | — |" in md
     reader = rr.chunk.RrdReader(str(out / "pendulum_rollouts.rrd"))
     logged = {c.entity_path.split("/")[2] for c in reader.store().stream()
               if c.entity_path.endswith("/outcome")}
