@@ -95,15 +95,27 @@ def main(argv=None) -> int:
         planners["snn"] = Planner(system, load_model(args.run / "models" / args.snn))
     else:
         print(f"no SNN at {args.run / 'models' / args.snn}: its row is left out")
+    filtered = f"{args.moe} top-{k_top}, p >= {args.min_probability:g}"
     planners.update({f"{args.moe} top-1": Planner(system, moe),
                 f"{args.moe} top-{k_top}": Planner(system, moe, candidates=k_top),
-                f"{args.moe} top-{k_top}, p >= {args.min_probability:g}": Planner(
-                    system, moe, candidates=k_top, min_probability=args.min_probability)})
+                filtered: Planner(system, moe, candidates=k_top,
+                                  min_probability=args.min_probability)})
+    # the multiplier memory: the solutions of the benchmark states' nearest training states,
+    # each polished from itself (IPOPT's multipliers at that optimum), ahead of the timed rows
+    memory = MultiplierMemory.from_dataset(train)
+    t0 = time.perf_counter()
+    with tqdm(total=len(memory.needed(states)), desc="multiplier memory",
+              unit="solution", leave=False) as bar:
+        lent = memory.fill(states, progress=lambda k: bar.update(k - bar.n))
+    print(f"multiplier memory: {lent} of {bar.n} training solutions, "
+          f"{1e3 * (time.perf_counter() - t0) / max(bar.n, 1):.1f} ms each "
+          "(ahead of the timed rows)")
+    planners[f"{filtered}, multiplier memory"] = Planner(
+        system, moe, candidates=k_top, min_probability=args.min_probability, memory=memory)
     planners.update({
         f"{args.moe} top-1 (FATROP)": Planner(system, moe, solver="fatrop"),
-        f"{args.moe} top-{k_top}, p >= {args.min_probability:g} (FATROP)": Planner(
-            system, moe, candidates=k_top, min_probability=args.min_probability,
-            solver="fatrop")})
+        f"{filtered} (FATROP)": Planner(system, moe, candidates=k_top,
+                                        min_probability=args.min_probability, solver="fatrop")})
     tr = planners[f"{args.moe} top-1"].transcription
     conv = train.converged
     train_P, train_Z = train.P[conv], train.Z[conv]
@@ -132,26 +144,10 @@ def main(argv=None) -> int:
             return p.cost, p.total_iterations
         return run
 
-    # the multiplier memory: the solutions of the benchmark states' nearest training states,
-    # each polished from itself (IPOPT's multipliers at that optimum), ahead of the timed rows
-    memory_rows = f"{args.moe} top-{k_top}, p >= {args.min_probability:g}"
-    memory = MultiplierMemory.from_dataset(train)
-    t0 = time.perf_counter()
-    with tqdm(total=len(memory.needed(states)), desc="multiplier memory",
-              unit="solution", leave=False) as bar:
-        lent = memory.fill(states, progress=lambda k: bar.update(k - bar.n))
-    print(f"multiplier memory: {lent} of {bar.n} training solutions, "
-          f"{1e3 * (time.perf_counter() - t0) / max(bar.n, 1):.1f} ms each "
-          "(ahead of the timed rows)")
-    planners[f"{memory_rows}, multiplier memory"] = Planner(
-        system, moe, candidates=k_top, min_probability=args.min_probability, memory=memory)
-
-    ipopt = {name: planned(p) for name, p in planners.items() if "FATROP" not in name}
-    fatrop = {name: planned(p) for name, p in planners.items() if "FATROP" in name}
     methods = {"multi-start online": multi_start, "one cold start": one_cold,
                "1-NN warm start": neighbours(1),
                f"{args.neighbours}-NN warm start": neighbours(args.neighbours),
-               **ipopt, **fatrop}
+               **{name: planned(p) for name, p in planners.items()}}
 
     # the methods take turns on each state (each state's order rotated), so a drift of the
     # host's speed during the run weighs on every method alike, not on the ones timed last
