@@ -79,8 +79,10 @@ def cluster_trajectories(Z: np.ndarray, method: str, n_clusters: int, seed: int)
 #    join two groups that the rest of their border separates), until it reaches
 #    JUMP_THRESHOLD or jumps by a factor GAP_FACTOR over every merge before it. Groups too
 #    small to train an expert join the neighbour group they are most continuous with.
-# 4. A vote: every sample takes the majority group of its nearest neighbours in [P, Z], which
-#    moves samples of a cell that reached across a jump back to their side.
+# 4. A vote: every sample near a group border takes the majority group of its VOTE_NEIGHBORS
+#    nearest neighbours in [P, Z], which moves samples of a cell that reached across a jump
+#    back to their side (of the quadrotor's 20,000 samples, a vote of 10 neighbours left 76
+#    in a group of another class, one of 20 leaves 1).
 
 #: Neighbours of each sample in the graph (standardised P).
 N_NEIGHBORS = 10
@@ -116,7 +118,9 @@ JUMP_THRESHOLD = 3.0
 GAP_FLOOR = 1.5
 GAP_FACTOR = 1.6
 
-#: Sweeps of the final vote of each sample's nearest neighbours in [P, Z].
+#: Neighbours in [P, Z] that each sample near a group border polls in the final vote, and
+#: the vote's sweeps at most.
+VOTE_NEIGHBORS = 20
 VOTE_SWEEPS = 5
 
 #: A group holding fewer samples than this share of the data is merged into a neighbour group.
@@ -578,7 +582,7 @@ def _vote(labels: np.ndarray, features: np.ndarray, src: np.ndarray,
     voters = np.flatnonzero(near)
     if len(voters) == 0:
         return labels
-    nn = NearestNeighbors(n_neighbors=min(N_NEIGHBORS, n - 1) + 1).fit(features)
+    nn = NearestNeighbors(n_neighbors=min(VOTE_NEIGHBORS, n - 1) + 1).fit(features)
     _, idx = nn.kneighbors(features[voters])
     rows = np.repeat(np.arange(len(voters)), idx.shape[1] - 1)
     for _ in range(VOTE_SWEEPS):

@@ -25,7 +25,7 @@ EXPECTED = {
     "cartpole": (4, 0.54),
     "reacher": (3, 0.98),
     "acrobot": (3, 0.88),
-    "quadrotor": (6, 0.90),
+    "quadrotor": (6, 0.93),
     "vehicle": (6, 0.95),
 }
 
