@@ -81,8 +81,7 @@ def cluster_trajectories(Z: np.ndarray, method: str, n_clusters: int, seed: int)
 #    small to train an expert join the neighbour group they are most continuous with.
 # 4. A vote: every sample near a group border takes the majority group of its VOTE_NEIGHBORS
 #    nearest neighbours in [P, Z], which moves samples of a cell that reached across a jump
-#    back to their side (of the quadrotor's 20,000 samples, a vote of 10 neighbours left 76
-#    in a group of another class, one of 20 leaves 1).
+#    back to their side (docs/learning.md gives what 10 and 20 neighbours leave).
 
 #: Neighbours of each sample in the graph (standardised P).
 N_NEIGHBORS = 10
