@@ -507,9 +507,14 @@ def find_continuous_groups(
     kept_apart = _final_borders(labels, region, tests)
     labels = _vote(labels, _features(g), g.src, g.dst)
     # number the groups in order of their first sample, so that equal input gives equal labels
-    _, first = np.unique(labels, return_index=True)
-    order = np.argsort(np.argsort(first))
-    labels = order[np.unique(labels, return_inverse=True)[1]].astype(np.int64)
+    # (the borders kept apart renumbered alike)
+    values, first = np.unique(labels, return_index=True)
+    number = dict(zip(values.tolist(), np.argsort(np.argsort(first)).tolist(), strict=True))
+    labels = np.array([number[v] for v in values.tolist()])[
+        np.unique(labels, return_inverse=True)[1]].astype(np.int64)
+    kept_apart = sorted(({**k, "groups": sorted(number[g] for g in k["groups"])}
+                         for k in kept_apart if all(g in number for g in k["groups"])),
+                        key=lambda k: k["groups"])
     report = GroupReport(
         sizes=[int(c) for c in np.bincount(labels)],
         n_neighbors=min(n_neighbors, n - 1),

@@ -131,6 +131,22 @@ def test_deterministic_and_independent_of_sample_order():
     assert adjusted_rand_score(first[perm], shuffled) == 1.0
 
 
+def test_borders_kept_apart_name_the_groups_of_the_labels():
+    """Three strips along p0: the borders kept apart are left-middle and middle-right, in the
+    numbering of the returned labels, also where the first sample of a group lies on a border
+    (it joins its group after the groups are numbered inside)."""
+    P = grid()
+    true = (P[:, 0] > -0.3).astype(int) + (P[:, 0] > 0.3)
+    edge = np.flatnonzero(true == 2)[np.argmin(P[true == 2, 0])]
+    order = np.r_[0, edge, np.delete(np.arange(1, len(P)), edge - 1)]
+    P, true = P[order], true[order]
+    labels, report = find_continuous_groups(P, trajectories(P, 3.0 * true))
+    group = [int(np.bincount(labels[true == t]).argmax()) for t in range(3)]
+    assert group[2] == 1  # the first sample after the first is the right strip's
+    assert [k["groups"] for k in report.kept_apart] == sorted(
+        sorted((group[t], group[t + 1])) for t in range(2)), report.summary(labels, true)
+
+
 def test_duplicated_parameters_and_constant_solutions():
     P = np.repeat(grid(10, 10), 2, axis=0)  # every point twice
     labels, report = find_continuous_groups(P, np.zeros((len(P), 3)))
