@@ -11,8 +11,8 @@ every expert's own prediction tracked from it (and the class each expert's group
     python bench/model_seeds.py eval/configs/quadrotor.toml --run runs/quadrotor \\
         --models moe-auto,moe-custom --seeds 0,1,2 [--experts] [--out seeds.json]
 
-Models are cached in ``RUN/seeds/<row>-s<seed>`` (the config's seed: the run's own model
-folder) and rollouts in ``RUN/seeds/rollouts``, so a second call costs only what is new.
+Models are cached in ``RUN/seeds/<row>-s<seed>`` and rollouts in ``RUN/seeds/rollouts`` (the
+config's seed: the run's own), so a second call costs only what is new.
 """
 
 from __future__ import annotations
@@ -86,11 +86,13 @@ def main() -> None:
     for mid in args.models.split(","):
         for seed in seeds:
             t0 = time.perf_counter()
-            folder = (args.run / "models" / mid if seed == cfg.seed
-                      else args.run / "seeds" / f"{mid}-s{seed}")
+            own = seed == cfg.seed  # the run's own model and rollouts
+            folder = args.run / "models" / mid if own else args.run / "seeds" / f"{mid}-s{seed}"
             model, _ = fit_or_load(specs[mid], system, train, folder, seed)
+            cache = (args.run / "rollouts" / f"{mid}.npz" if own
+                     else args.run / "seeds" / "rollouts" / f"{mid}-s{seed}.npz")
             ev = evaluate(model, val.P, tracker, exact=val.Z, exact_mask=val.converged,
-                          cache=args.run / "seeds" / "rollouts" / f"{mid}-s{seed}.npz",
+                          cache=cache,
                           key={"validation": val.manifest_hash, "model": model.metadata_},
                           workers=args.workers)
             failed = np.flatnonzero(~ev.rollouts.success)
