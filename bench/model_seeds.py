@@ -41,23 +41,22 @@ def group_classes(model, system, train) -> np.ndarray | None:
     return np.unique(classes)[contingency_matrix(labels, classes).argmax(axis=1)]
 
 
-def expert_outcomes(model, system, tracker, val, states: np.ndarray, owner) -> list[dict]:
-    """Every expert's prediction tracked from each of ``states``."""
+def expert_outcomes(model, system, tracker, val, states: np.ndarray, owner,
+                    workers: int) -> list[dict]:
+    """Every expert's prediction tracked from each of ``states`` (one batch of rollouts)."""
     k = model.n_experts_
     order, Z = model.predict_top(val.P[states], k)
     proba = model.predict_proba(val.P[states])
     truth = system.classes(val.Z[states])
-    out = []
-    for j, i in enumerate(states):
-        res = tracker.rollout_batch(np.repeat(val.P[[i]], k, axis=0), Z[j], workers=2)
-        by_expert = {int(order[j, c]): str(res.reason[c]) for c in range(k)}
-        out.append({
-            "state": int(i), "class": int(truth[j]), "gate": int(order[j, 0]),
-            "gate_probabilities": np.round(np.sort(proba[j])[::-1][:3], 3).tolist(),
-            "experts": {e: {"class": int(owner[e]), "outcome": by_expert[e]}
-                        for e in sorted(by_expert)},
-        })
-    return out
+    res = tracker.rollout_batch(np.repeat(val.P[states], k, axis=0), Z.reshape(-1, Z.shape[-1]),
+                                workers=workers)
+    reason = res.reason.reshape(len(states), k)
+    return [{
+        "state": int(i), "class": int(truth[j]), "gate": int(order[j, 0]),
+        "gate_probabilities": np.round(np.sort(proba[j])[::-1][:3], 3).tolist(),
+        "experts": {int(e): {"class": int(owner[e]), "outcome": str(reason[j, c])}
+                    for c, e in sorted(enumerate(order[j]), key=lambda ce: ce[1])},
+    } for j, i in enumerate(states)]
 
 
 def main() -> None:
@@ -101,9 +100,10 @@ def main() -> None:
                    "failed_states": failed.tolist(),
                    "groups": getattr(model, "n_experts_", None),
                    "seconds": round(time.perf_counter() - t0, 1)}
-            owner = group_classes(model, system, train)
-            if args.experts and owner is not None and len(failed):
-                row["failures"] = expert_outcomes(model, system, tracker, val, failed, owner)
+            owner = group_classes(model, system, train) if args.experts else None
+            if owner is not None and len(failed):
+                row["failures"] = expert_outcomes(model, system, tracker, val, failed, owner,
+                                                  args.workers)
             results[f"{mid}-s{seed}"] = row
             base = results[f"{mid}-s{cfg.seed}"]["success"]
             print(f"{mid} seed {seed}: {row['success']}/{row['n']} ({row['success'] - base:+d} "

@@ -508,10 +508,10 @@ def find_continuous_groups(
     labels = _vote(labels, _features(g), g.src, g.dst)
     # number the groups in order of their first sample, so that equal input gives equal labels
     # (the borders kept apart renumbered alike)
-    values, first = np.unique(labels, return_index=True)
-    number = dict(zip(values.tolist(), np.argsort(np.argsort(first)).tolist(), strict=True))
-    labels = np.array([number[v] for v in values.tolist()])[
-        np.unique(labels, return_inverse=True)[1]].astype(np.int64)
+    values, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
+    renumbered = np.argsort(np.argsort(first))
+    labels = renumbered[inverse].astype(np.int64)
+    number = dict(zip(values.tolist(), renumbered.tolist(), strict=True))
     kept_apart = sorted(({**k, "groups": sorted(number[g] for g in k["groups"])}
                          for k in kept_apart if all(g in number for g in k["groups"])),
                         key=lambda k: k["groups"])
